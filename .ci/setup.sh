@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Sets up dp3-toolkit on a fresh Debian machine with Python 3.11: the system packages it needs, a virtualenv in
+# .venv, PyTorch 2.13.0 (CPU) first, the locked Python packages, then the project in editable mode.
+# --test also installs Chromium for the browser tests.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+pkgs=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1)
+if [[ "${1:-}" == "--test" ]]; then pkgs+=(chromium); fi
+missing=()
+for p in "${pkgs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+  sudo=""
+  if [[ $(id -u) -ne 0 ]]; then sudo="sudo"; fi
+  echo "installing system packages: ${missing[*]}"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+
+py="${PYTHON:-python3.11}"
+command -v "$py" >/dev/null || py=python3
+[[ -x .venv/bin/python ]] || "$py" -m venv .venv
+pip=(.venv/bin/python -m pip --disable-pip-version-check -q)
+"${pip[@]}" install torch==2.13.0
+"${pip[@]}" install -r .ci/requirements.lock
+"${pip[@]}" install --no-deps --no-build-isolation -e . 2>/dev/null || "${pip[@]}" install --no-deps -e .
+echo "dp3-toolkit is set up in .venv"

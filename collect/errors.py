@@ -1,0 +1,37 @@
+"""Exceptions raised by the workcell: one base class so callers can catch every workcell error at once."""
+
+from __future__ import annotations
+
+
+class WorkcellError(Exception):
+    """Base class of every error the simulated workcell raises on bad input."""
+
+
+class UnknownRobotError(WorkcellError, KeyError):
+    """A robot name that is not registered."""
+
+    def __str__(self) -> str:  # KeyError quotes its message; keep it readable
+        return str(self.args[0]) if self.args else ""
+
+
+class UnknownTaskError(WorkcellError, KeyError):
+    """A task name that is not registered, or a task that the chosen robot cannot do."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+class InvalidCameraError(WorkcellError, ValueError):
+    """Camera settings that cannot render (zero or negative resolution, bad field of view)."""
+
+
+class InvalidCropError(WorkcellError, ValueError):
+    """A crop box whose lower corner is not strictly below its upper corner, or not finite."""
+
+
+class InvalidPointCountError(WorkcellError, ValueError):
+    """A point count for farthest point sampling that is not a positive integer."""
+
+
+class RobotModelError(WorkcellError, ValueError):
+    """A robot MJCF that lacks an element its role mapping names."""

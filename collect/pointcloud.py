@@ -1,0 +1,138 @@
+"""Point-cloud processing shared by simulated and real cameras: crop box, optional voxel/outlier filtering, FPS.
+
+The order is: world-frame crop → (optional) voxel downsampling → (optional) statistical outlier removal → farthest
+point sampling to exactly N points, zero-padded when fewer survive (as DP3 does). Output is float32 (N, 3), or
+(N, 6) with RGB in 0–255 appended, DP3's colour convention.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from collect.errors import InvalidCropError, InvalidPointCountError
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """An axis-aligned world-frame box; points outside it are dropped."""
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        lo = np.asarray(self.low, dtype=float)
+        hi = np.asarray(self.high, dtype=float)
+        if lo.shape != (3,) or hi.shape != (3,):
+            raise InvalidCropError(f"crop box corners must have 3 values each, got low={self.low} high={self.high}")
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+            raise InvalidCropError(f"crop box corners must be finite, got low={self.low} high={self.high}")
+        if not (lo < hi).all():
+            bad = ", ".join("xyz"[i] for i in np.flatnonzero(lo >= hi))
+            raise InvalidCropError(
+                f"impossible crop box: low must be below high on every axis, but not on {bad} "
+                f"(low={tuple(lo)}, high={tuple(hi)})"
+            )
+        object.__setattr__(self, "low", tuple(float(v) for v in lo))
+        object.__setattr__(self, "high", tuple(float(v) for v in hi))
+
+    def mask(self, points: np.ndarray) -> np.ndarray:
+        p = points[:, :3]
+        return np.all((p >= np.asarray(self.low, p.dtype)) & (p <= np.asarray(self.high, p.dtype)), axis=1)
+
+    def as_list(self) -> list[list[float]]:
+        return [list(self.low), list(self.high)]
+
+
+@dataclass(frozen=True)
+class PointCloudConfig:
+    """How raw back-projected points become the policy's cloud.
+
+    ``fps`` is ``"kdline"`` (fpsample's bucket QuickFPS, fast, within 1% of exact coverage) or ``"exact"``.
+    ``voxel_size`` (m) and ``outlier_neighbors``/``outlier_std`` enable open3d filters for dense, noisy real clouds.
+    """
+
+    num_points: int = 1024
+    crop: CropBox | None = None
+    use_rgb: bool = False
+    fps: str = "kdline"
+    voxel_size: float | None = None
+    outlier_neighbors: int = 0
+    outlier_std: float = 2.0
+
+    def __post_init__(self) -> None:
+        n = self.num_points
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n <= 0:
+            raise InvalidPointCountError(f"num_points must be a positive integer (e.g. 512 or 1024), got {n!r}")
+        if self.fps not in ("kdline", "exact"):
+            raise ValueError(f"fps must be 'kdline' or 'exact', got {self.fps!r}")
+        if self.voxel_size is not None and not (self.voxel_size > 0):
+            raise ValueError(f"voxel_size must be positive metres, got {self.voxel_size!r}")
+        if self.outlier_neighbors < 0 or not (self.outlier_std > 0):
+            raise ValueError("outlier_neighbors must be >= 0 and outlier_std > 0")
+
+    @property
+    def channels(self) -> int:
+        return 6 if self.use_rgb else 3
+
+
+def farthest_point_indices(points: np.ndarray, k: int, method: str = "kdline") -> np.ndarray:
+    """Indices of ``k`` farthest-point samples of ``points`` (M, 3), starting from index 0 (deterministic)."""
+    m = len(points)
+    if k >= m:
+        return np.arange(m)
+    import fpsample
+
+    pts = np.ascontiguousarray(points[:, :3], dtype=np.float32)
+    if method == "exact":
+        return np.asarray(fpsample.fps_sampling(pts, k, start_idx=0), dtype=np.int64)
+    h = max(1, min(7, int(math.log2(max(m, 2))) - 4))
+    return np.asarray(fpsample.bucket_fps_kdline_sampling(pts, k, h=h, start_idx=0), dtype=np.int64)
+
+
+class PointCloudProcessor:
+    """Applies a `PointCloudConfig` to raw points. Stateless apart from the config; cheap to call per frame."""
+
+    def __init__(self, config: PointCloudConfig) -> None:
+        self.config = config
+
+    def __call__(self, points: np.ndarray, colors: np.ndarray | None = None) -> np.ndarray:
+        """Process (M, 3) world points (and optional (M, 3) uint8 colours) into (N, C) float32."""
+        cfg = self.config
+        pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        keep = np.isfinite(pts).all(axis=1)
+        if cfg.crop is not None:
+            keep &= cfg.crop.mask(pts)
+        pts = pts[keep]
+        cols = None
+        if cfg.use_rgb:
+            if colors is None:
+                raise ValueError("use_rgb=True needs colours: render the camera with rgb=True")
+            cols = np.asarray(colors).reshape(-1, 3)[keep].astype(np.float32)
+        if cfg.voxel_size is not None or cfg.outlier_neighbors > 0:
+            pts, cols = _open3d_filter(pts, cols, cfg)
+        idx = farthest_point_indices(pts, cfg.num_points, cfg.fps)
+        out = np.zeros((cfg.num_points, cfg.channels), dtype=np.float32)
+        out[: len(idx), :3] = pts[idx]
+        if cols is not None:
+            out[: len(idx), 3:] = cols[idx]
+        return out
+
+
+def _open3d_filter(pts: np.ndarray, cols: np.ndarray | None, cfg: PointCloudConfig):
+    if len(pts) == 0:
+        return pts, cols
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+    if cols is not None:
+        pc.colors = o3d.utility.Vector3dVector(cols.astype(np.float64) / 255.0)
+    if cfg.voxel_size is not None:
+        pc = pc.voxel_down_sample(cfg.voxel_size)
+    if cfg.outlier_neighbors > 0 and len(pc.points) > cfg.outlier_neighbors:
+        pc, _ = pc.remove_statistical_outlier(nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std)
+    out = np.asarray(pc.points, dtype=np.float32)
+    out_cols = (np.asarray(pc.colors, dtype=np.float32) * 255.0) if cols is not None else None
+    return out, out_cols

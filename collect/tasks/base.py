@@ -1,0 +1,398 @@
+"""`Task`: one tabletop workcell scene (robot, table, objects, camera) with a Gymnasium-style API.
+
+A task owns the MuJoCo model and data, the camera, the point-cloud processor and the arm IK. Actions are absolute
+targets in the layout of ``agent_pos`` — TCP position (m, robot base frame = world), TCP rotation vector relative to
+the robot's home TCP orientation (``R = exp(r) · R_home``, world frame), then the tool (gripper opening in m, or 16
+hand joint targets in rad) — or, with ``action_mode="delta"``, offsets from the current ``agent_pos``. Each control
+step runs IK once and several physics sub-steps, ramping the joint targets over the first 60 % of the period.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field, replace
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+
+from collect.camera import CameraConfig, DepthCamera
+from collect.errors import UnknownTaskError, WorkcellError
+from collect.ik import ArmIK
+from collect.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor
+from collect.robots import Robot, get_robot
+from collect.rotations import look_at_xyaxes, matrix_to_rotvec, rotvec_to_matrix
+
+ROBOT_PREFIX = "robot/"
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Settings shared by every task. ``crop=None`` uses the task's default crop box."""
+
+    control_hz: float = 10.0
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    num_points: int = 1024
+    crop: CropBox | None = None
+    use_rgb_cloud: bool = False
+    voxel_size: float | None = None
+    outlier_neighbors: int = 0
+    action_mode: str = "absolute"
+    max_steps: int | None = None
+    physics_dt: float = 0.002
+    render: bool = True
+    terminate_on_success: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.control_hz > 0) or self.control_hz > 1.0 / self.physics_dt:
+            raise WorkcellError(
+                f"control_hz must be in (0, {1.0 / self.physics_dt:g}] (one physics step of {self.physics_dt} s "
+                f"at most per control step), got {self.control_hz!r}"
+            )
+        if self.action_mode not in ("absolute", "delta"):
+            raise WorkcellError(f"action_mode must be 'absolute' or 'delta', got {self.action_mode!r}")
+        if self.max_steps is not None and self.max_steps <= 0:
+            raise WorkcellError(f"max_steps must be positive, got {self.max_steps!r}")
+        if self.use_rgb_cloud and not self.camera.rgb:
+            object.__setattr__(self, "camera", replace(self.camera, rgb=True))
+
+
+class Task(ABC):
+    """Base class of the built-in tasks. Subclasses describe objects, randomization, success and an expert."""
+
+    name: ClassVar[str]
+    robots: ClassVar[tuple[str, ...]]
+    description: ClassVar[str] = ""
+    default_max_steps: ClassVar[int] = 100
+    default_crop: ClassVar[CropBox] = CropBox((0.2, -0.4, 0.005), (0.9, 0.4, 0.6))
+    camera_pos: ClassVar[tuple[float, float, float]] = (1.0, 0.0, 0.48)
+    camera_target: ClassVar[tuple[float, float, float]] = (0.5, 0.0, 0.1)
+    camera_fovy: ClassVar[float] = 58.0
+    randomization: ClassVar[dict[str, Any]] = {}
+
+    def __init__(self, robot: str | Robot = "gripper", config: TaskConfig | None = None) -> None:
+        self.robot = robot if isinstance(robot, Robot) else get_robot(robot)
+        if self.robot.name not in self.robots and self.robot.kind not in self.robots:
+            raise UnknownTaskError(
+                f"task {self.name!r} is for robot {' or '.join(self.robots)}, not {self.robot.name!r}"
+            )
+        self.config = config or TaskConfig()
+        self.max_steps = self.config.max_steps or self.default_max_steps
+        self.crop = self.config.crop or self.default_crop
+        self.model = self._build_model()
+        self.data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, self.data)
+        self.n_substeps = max(1, int(round(1.0 / (self.config.control_hz * self.model.opt.timestep))))
+        r = self.robot.roles
+        jid = lambda n: self.model.joint(ROBOT_PREFIX + n).id  # noqa: E731
+        self._arm_qadr = np.array([self.model.jnt_qposadr[jid(j)] for j in r.arm_joints])
+        self._arm_dadr = np.array([self.model.jnt_dofadr[jid(j)] for j in r.arm_joints])
+        self._tool_qadr = np.array([self.model.jnt_qposadr[jid(j)] for j in r.tool_joints], dtype=int)
+        self._tool_dadr = np.array([self.model.jnt_dofadr[jid(j)] for j in r.tool_joints], dtype=int)
+        self._arm_act = np.array([self.model.actuator(ROBOT_PREFIX + a).id for a in r.arm_actuators])
+        self._tool_act = np.array([self.model.actuator(ROBOT_PREFIX + a).id for a in r.tool_actuators])
+        self._tool_state = np.asarray(r.tool_state, dtype=float)
+        self._tcp = self.model.site(ROBOT_PREFIX + r.tcp_site).id
+        self.tool_low, self.tool_high = self.model.actuator_ctrlrange[self._tool_act].T.copy()
+        self.ik = ArmIK(self.robot)
+        _, self.home_rotation = self.ik.forward(np.asarray(r.arm_home))
+        self.camera: DepthCamera | None = None
+        if self.config.render:
+            self.camera = DepthCamera(self.model, "front", self.config.camera)
+        self.pointcloud = PointCloudProcessor(
+            PointCloudConfig(
+                num_points=self.config.num_points,
+                crop=self.crop,
+                use_rgb=self.config.use_rgb_cloud,
+                voxel_size=self.config.voxel_size,
+                outlier_neighbors=self.config.outlier_neighbors,
+            )
+        )
+        self.rng = np.random.default_rng()
+        self.seed: int | None = None
+        self.steps = 0
+        self._q_cmd = np.asarray(r.arm_home, dtype=float)
+        self._tool_cmd = np.asarray(r.tool_home, dtype=float)
+
+    # ---- what subclasses provide ------------------------------------------------------------------------------
+    @abstractmethod
+    def objects_xml(self) -> str:
+        """MJCF worldbody elements (bodies, geoms) of the task's objects."""
+
+    def assets_xml(self) -> str:
+        return ""
+
+    @abstractmethod
+    def randomize(self, rng: np.random.Generator) -> None:
+        """Place the objects for a new episode (write ``self.data.qpos``)."""
+
+    @abstractmethod
+    def is_success(self) -> bool:
+        """Whether the current state satisfies the task's success condition."""
+
+    @abstractmethod
+    def make_expert(self) -> Expert:
+        """A scripted expert for this task, acting in the task's action space."""
+
+    # ---- scene ------------------------------------------------------------------------------------------------
+    def _scene_xml(self) -> str:
+        xy = " ".join(f"{v:.6f}" for v in look_at_xyaxes(np.array(self.camera_pos), np.array(self.camera_target)))
+        pos = " ".join(map(str, self.camera_pos))
+        return f"""<mujoco model="dp3_{self.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{self.config.physics_dt}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <visual>
+    <global offwidth="640" offheight="480"/>
+    <map znear="0.01" zfar="20"/>
+    <quality shadowsize="0"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5"/>
+  </visual>
+  <statistic extent="1.5" center="0.45 0 0.2"/>
+  <default>
+    <default class="object">
+      <geom contype="1" conaffinity="3" condim="4" friction="1.0 0.01 0.001" solref="0.004 1"/>
+    </default>
+  </default>
+  <asset>
+    <material name="table" rgba="0.55 0.42 0.3 1"/>
+    {self.assets_xml()}
+  </asset>
+  <worldbody>
+    <light pos="0.6 0.3 1.8" dir="-0.2 -0.1 -1" directional="true" diffuse="0.5 0.5 0.5"/>
+    <geom name="floor" type="plane" pos="0 0 -0.76" size="4 4 0.1" rgba="0.35 0.36 0.38 1" contype="1" conaffinity="3"/>
+    <geom name="table" type="box" size="0.62 0.75 0.02" pos="0.42 0 -0.02" material="table"
+          contype="1" conaffinity="3" friction="0.8 0.005 0.0001"/>
+    <camera name="front" pos="{pos}" xyaxes="{xy}" fovy="{self.camera_fovy}"/>
+    {self.objects_xml()}
+  </worldbody>
+</mujoco>"""
+
+    def _build_model(self) -> mujoco.MjModel:
+        spec = mujoco.MjSpec.from_string(self._scene_xml())
+        frame = spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
+        spec.attach(self.robot.spec(), prefix=ROBOT_PREFIX, frame=frame)
+        return spec.compile()
+
+    # ---- Gymnasium-style API ------------------------------------------------------------------------------------
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return self.robot.action_names
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+    def reset(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode. A seed makes the object placement (and so the whole episode) reproducible."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+            self.seed = int(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        r = self.robot.roles
+        self.data.qpos[self._arm_qadr] = r.arm_home
+        tool_home = np.asarray(r.tool_home, dtype=float)
+        if len(self._tool_qadr):
+            self.data.qpos[self._tool_qadr] = np.linalg.pinv(self._tool_state) @ tool_home
+        self.data.ctrl[self._arm_act] = r.arm_home
+        self.data.ctrl[self._tool_act] = tool_home
+        self.randomize(self.rng)
+        mujoco.mj_forward(self.model, self.data)
+        for _ in range(int(0.2 / self.model.opt.timestep)):  # let objects settle on the table
+            mujoco.mj_step(self.model, self.data)
+        self.ik.reset(np.asarray(r.arm_home))
+        self._q_cmd = np.asarray(r.arm_home, dtype=float).copy()
+        self._tool_cmd = tool_home.copy()
+        self.steps = 0
+        self.on_reset()
+        return self.observe(), self._info()
+
+    def on_reset(self) -> None:
+        """Hook for subclasses that track state across an episode."""
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Apply one action for one control period; returns obs, reward, terminated, truncated, info."""
+        action = np.asarray(action, dtype=float).reshape(-1)
+        if action.shape != (self.action_dim,):
+            raise WorkcellError(f"action must have {self.action_dim} values {self.action_names}, got {action.shape}")
+        if not np.isfinite(action).all():
+            raise WorkcellError("action contains NaN or inf")
+        pos, rot, tool = self._targets(action)
+        q_target = self.ik.solve(pos, rot)
+        tool = np.clip(tool, self.tool_low, self.tool_high)
+        q_prev, tool_prev = self._q_cmd, self._tool_cmd
+        n = self.n_substeps
+        ramp = max(1, int(0.6 * n))  # reach the new targets within the period, then let the arm settle
+        for i in range(1, n + 1):
+            a = min(1.0, i / ramp)
+            self.data.ctrl[self._arm_act] = q_prev + a * (q_target - q_prev)
+            self.data.ctrl[self._tool_act] = tool_prev + a * (tool - tool_prev)
+            mujoco.mj_step(self.model, self.data)
+        self._q_cmd, self._tool_cmd = q_target, tool
+        self.steps += 1
+        self.after_step()
+        success = self.is_success()
+        terminated = bool(success and self.config.terminate_on_success)
+        truncated = bool(self.steps >= self.max_steps and not terminated)
+        return self.observe(), float(success), terminated, truncated, self._info(success)
+
+    def after_step(self) -> None:
+        """Hook for subclasses that track state across steps (e.g. whether an object was ever lifted)."""
+
+    def _targets(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pos, rotvec, tool = action[:3], action[3:6], action[6:]
+        if self.config.action_mode == "delta":
+            cur = self.agent_pos()
+            pos = cur[:3] + pos
+            rot = rotvec_to_matrix(rotvec) @ rotvec_to_matrix(cur[3:6]) @ self.home_rotation
+            return pos, rot, cur[6:] + tool
+        return pos, rotvec_to_matrix(rotvec) @ self.home_rotation, tool
+
+    # ---- observation --------------------------------------------------------------------------------------------
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.data.site_xpos[self._tcp].copy(), self.data.site_xmat[self._tcp].reshape(3, 3).copy()
+
+    def agent_pos(self) -> np.ndarray:
+        """Measured TCP position, TCP rotation vector (relative to home orientation) and tool state."""
+        pos, rot = self.tcp_pose()
+        rv = matrix_to_rotvec(rot @ self.home_rotation.T)
+        tool = self._tool_state @ self.data.qpos[self._tool_qadr] if len(self._tool_qadr) else np.zeros(0)
+        return np.concatenate([pos, rv, tool]).astype(np.float32)
+
+    def pose_action(self, pos: np.ndarray, rot: np.ndarray, tool: np.ndarray) -> np.ndarray:
+        """The absolute action that commands TCP ``pos``/``rot`` (3×3) and ``tool``."""
+        rv = matrix_to_rotvec(np.asarray(rot) @ self.home_rotation.T)
+        return np.concatenate([pos, rv, np.atleast_1d(tool)]).astype(np.float64)
+
+    def observe(self) -> dict[str, np.ndarray]:
+        obs = {
+            "agent_pos": self.agent_pos(),
+            "joint_pos": self.data.qpos[np.concatenate([self._arm_qadr, self._tool_qadr])].astype(np.float32),
+            "joint_vel": self.data.qvel[np.concatenate([self._arm_dadr, self._tool_dadr])].astype(np.float32),
+        }
+        if self.camera is not None:
+            depth = self.camera.render_depth(self.data)
+            points, valid = self.camera.backproject(depth, self.camera.extrinsics(self.data))
+            colors = None
+            if self.config.camera.rgb:
+                rgb = self.camera.render_rgb(self.data)
+                obs["rgb"] = rgb
+                colors = rgb.reshape(-1, 3)
+            obs["depth"] = depth
+            obs["point_cloud"] = self.pointcloud(points[valid], None if colors is None else colors[valid])
+        return obs
+
+    def _info(self, success: bool | None = None) -> dict[str, Any]:
+        return {"success": self.is_success() if success is None else success, "seed": self.seed, "step": self.steps}
+
+    # ---- metadata for datasets ----------------------------------------------------------------------------------
+    def metadata(self) -> dict[str, Any]:
+        """What a dataset needs to interpret and regenerate this task's observations."""
+        cam: dict[str, Any] = {"name": "front", "width": self.config.camera.width, "height": self.config.camera.height}
+        if self.camera is not None:
+            cam["intrinsics"] = self.camera.intrinsics.tolist()
+            cam["extrinsics"] = self.camera.extrinsics(self.data).tolist()
+        joint_names = [*self.robot.roles.arm_joints, *self.robot.roles.tool_joints]
+        return {
+            "task": self.name,
+            "robot": self.robot.name,
+            "control_hz": self.config.control_hz,
+            "action_mode": self.config.action_mode,
+            "camera": cam,
+            "crop_box": self.crop.as_list(),
+            "num_points": self.config.num_points,
+            "point_channels": self.pointcloud.config.channels,
+            "state_names": list(self.robot.action_names),
+            "action_names": list(self.robot.action_names),
+            "joint_names": joint_names,
+            "home_rotation": self.home_rotation.tolist(),
+            "randomization": self.randomization,
+            "mujoco_version": mujoco.__version__,
+        }
+
+    def close(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
+
+    def __enter__(self) -> Task:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- helpers for subclasses ---------------------------------------------------------------------------------
+    def set_free_body(self, joint: str, pos: np.ndarray, quat: np.ndarray) -> None:
+        adr = self.model.jnt_qposadr[self.model.joint(joint).id]
+        self.data.qpos[adr : adr + 3] = pos
+        self.data.qpos[adr + 3 : adr + 7] = quat
+
+    def body_pose(self, body: str) -> tuple[np.ndarray, np.ndarray]:
+        b = self.data.body(body)
+        return b.xpos.copy(), b.xmat.reshape(3, 3).copy()
+
+    def geoms_touch(self, geoms_a: set[int], geoms_b: set[int]) -> bool:
+        for i in range(self.data.ncon):
+            c = self.data.contact[i]
+            if (c.geom1 in geoms_a and c.geom2 in geoms_b) or (c.geom2 in geoms_a and c.geom1 in geoms_b):
+                return True
+        return False
+
+    def body_geoms(self, *bodies: str) -> set[int]:
+        ids = {self.model.body(b).id for b in bodies}
+        return {g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] in ids}
+
+
+class Expert(ABC):
+    """A scripted demonstrator: reads the task's privileged state, returns actions in the task's action space."""
+
+    def __init__(self, task: Task) -> None:
+        self.task = task
+        self.done = False
+
+    def reset(self) -> None:
+        self.done = False
+
+    @abstractmethod
+    def act(self) -> np.ndarray:
+        """The next absolute action; sets ``done`` once the demonstration is over."""
+
+
+class WaypointExpert(Expert):
+    """An expert that moves through phases; each phase computes its goal when it starts (from the current state)
+    and is interpolated over its number of control steps with a smooth profile."""
+
+    def phases(self) -> list:
+        """A list of callables ``() -> (position, rotation 3×3, tool, steps)``."""
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        super().reset()
+        self._phases = self.phases()
+        self._k = -1
+        pos, rot = self.task.tcp_pose()
+        self._goal = (pos, rot, np.asarray(self.task._tool_cmd, dtype=float))
+        self._start = self._goal
+        self._n = 0
+        self._i = 0
+
+    def act(self) -> np.ndarray:
+        if self._i >= self._n:
+            self._k += 1
+            if self._k >= len(self._phases):
+                self.done = True
+                return self.task.pose_action(*self._goal)
+            self._start = self._goal
+            pos, rot, tool, n = self._phases[self._k]()
+            self._goal = (np.asarray(pos, float), np.asarray(rot, float), np.atleast_1d(np.asarray(tool, float)))
+            self._n, self._i = max(1, int(n)), 0
+        self._i += 1
+        a = self._i / self._n
+        s = a * a * (3.0 - 2.0 * a)  # smoothstep
+        p0, r0, t0 = self._start
+        p1, r1, t1 = self._goal
+        pos = p0 + s * (p1 - p0)
+        rot = rotvec_to_matrix(s * matrix_to_rotvec(r1 @ r0.T)) @ r0
+        tool = t0 + s * (t1 - t0)
+        if self._k == len(self._phases) - 1 and self._i >= self._n:
+            self.done = True
+        return self.task.pose_action(pos, rot, tool)

@@ -1,0 +1,161 @@
+"""The tasks' Gymnasium-style API, determinism, observations, action modes, experts and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import collect
+from collect.errors import UnknownRobotError, UnknownTaskError, WorkcellError
+from collect.tasks import TASKS, default_task, list_tasks
+
+
+def _rollout(task, seed):
+    obs, info = task.reset(seed=seed)
+    expert = task.make_expert()
+    expert.reset()
+    while not expert.done:
+        obs, reward, term, trunc, info = task.step(expert.act())
+        if term or trunc:
+            break
+    return obs, info
+
+
+def test_registry_and_defaults():
+    assert {"lift", "pour", "hand_lift", "drill"} <= set(list_tasks())
+    assert set(list_tasks("gripper")) == {"lift", "pour"}
+    assert set(list_tasks("allegro")) == {"hand_lift", "drill"}
+    assert default_task("gripper") == "lift" and default_task("allegro") == "hand_lift"
+
+
+@pytest.mark.parametrize(("name", "robot", "dim"), [("lift", "gripper", 7), ("drill", "allegro", 22)])
+def test_observation_layout(name, robot, dim):
+    task = collect.make_task(name, robot)
+    obs, info = task.reset(seed=0)
+    assert obs["point_cloud"].shape == (1024, 3) and obs["point_cloud"].dtype == np.float32
+    assert obs["depth"].shape == (84, 84)
+    assert obs["agent_pos"].shape == (dim,)
+    n_joints = 9 if robot == "gripper" else 23
+    assert obs["joint_pos"].shape == (n_joints,) and obs["joint_vel"].shape == (n_joints,)
+    assert task.action_dim == dim and len(task.action_names) == dim
+    assert info == {"success": False, "seed": 0, "step": 0}
+    # The cloud lies inside the crop box (padding rows are exact zeros).
+    pc = obs["point_cloud"]
+    real = pc[np.abs(pc).sum(axis=1) > 0]
+    assert len(real) > 30  # at reset only the object (and maybe the tool) is in view
+    lo, hi = np.array(task.crop.low), np.array(task.crop.high)
+    assert ((real >= lo - 1e-6) & (real <= hi + 1e-6)).all()
+    meta = task.metadata()
+    assert meta["robot"] == robot and meta["task"] == name and len(meta["action_names"]) == dim
+    assert np.array(meta["camera"]["intrinsics"]).shape == (3, 3)
+    assert np.array(meta["camera"]["extrinsics"]).shape == (4, 4)
+    task.close()
+
+
+def test_same_seed_same_episode_and_other_seed_differs():
+    a = collect.make_task("lift", "gripper")
+    b = collect.make_task("lift", "gripper")
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    np.testing.assert_array_equal(oa["point_cloud"], ob["point_cloud"])
+    ea, eb = a.make_expert(), b.make_expert()
+    ea.reset()
+    eb.reset()
+    for _ in range(15):
+        oa, *_ = a.step(ea.act())
+        ob, *_ = b.step(eb.act())
+    np.testing.assert_array_equal(oa["point_cloud"], ob["point_cloud"])
+    np.testing.assert_array_equal(oa["joint_pos"], ob["joint_pos"])
+    b.reset(seed=8)
+    assert not np.allclose(a.data.body("cube").xpos, b.data.body("cube").xpos)
+
+
+def test_reset_without_seed_continues_the_stream():
+    task = collect.make_task("lift", "gripper", collect.TaskConfig(render=False))
+    task.reset(seed=1)
+    first = task.data.body("cube").xpos.copy()
+    task.reset()
+    assert not np.allclose(first, task.data.body("cube").xpos)
+
+
+@pytest.mark.parametrize(("name", "seeds"), [("lift", [0, 1, 2]), ("pour", [0, 1]), ("hand_lift", [0, 1]),
+                                            ("drill", [0, 1])])
+def test_experts_succeed(name, seeds):
+    cls = TASKS[name]
+    task = collect.make_task(name, cls.robots[0], collect.TaskConfig(render=False))
+    for seed in seeds:
+        _, info = _rollout(task, seed)
+        assert info["success"], f"{name} expert failed on seed {seed}"
+
+
+def test_holding_the_current_pose_keeps_the_robot_still():
+    task = collect.make_task("lift", "gripper", collect.TaskConfig(render=False))
+    obs, _ = task.reset(seed=0)
+    start = obs["agent_pos"].copy()
+    for _ in range(5):
+        obs, *_ = task.step(obs["agent_pos"])
+    np.testing.assert_allclose(obs["agent_pos"], start, atol=2e-3)
+
+
+def test_absolute_action_reaches_its_target():
+    task = collect.make_task("lift", "gripper", collect.TaskConfig(render=False))
+    obs, _ = task.reset(seed=0)
+    target = obs["agent_pos"].astype(float).copy()
+    target[:3] += [0.05, -0.04, -0.1]
+    target[5] += 0.3
+    target[6] = 0.02
+    for _ in range(6):
+        obs, *_ = task.step(target)
+    np.testing.assert_allclose(obs["agent_pos"][:6], target[:6], atol=3e-3)
+    assert obs["agent_pos"][6] == pytest.approx(0.02, abs=3e-3)
+
+
+def test_delta_actions():
+    task = collect.make_task("lift", "gripper", collect.TaskConfig(render=False, action_mode="delta"))
+    obs, _ = task.reset(seed=0)
+    start = obs["agent_pos"].copy()
+    step = np.zeros(7)
+    step[2] = 0.02
+    for _ in range(3):
+        obs, *_ = task.step(step)
+    assert obs["agent_pos"][2] - start[2] == pytest.approx(0.06, abs=6e-3)
+    np.testing.assert_allclose(obs["agent_pos"][:2], start[:2], atol=3e-3)
+
+
+def test_truncation_at_max_steps():
+    task = collect.make_task("lift", "gripper", collect.TaskConfig(render=False, max_steps=3))
+    obs, _ = task.reset(seed=0)
+    flags = [task.step(obs["agent_pos"])[3] for _ in range(3)]
+    assert flags == [False, False, True]
+
+
+def test_control_rate_sets_physics_substeps():
+    assert collect.make_task("lift", config=collect.TaskConfig(render=False, control_hz=10)).n_substeps == 50
+    assert collect.make_task("lift", config=collect.TaskConfig(render=False, control_hz=25)).n_substeps == 20
+
+
+def test_rgb_point_cloud_has_six_channels():
+    task = collect.make_task("lift", "gripper", collect.TaskConfig(use_rgb_cloud=True, num_points=512))
+    obs, _ = task.reset(seed=0)
+    assert obs["point_cloud"].shape == (512, 6)
+    assert obs["point_cloud"][:, 3:].max() > 100  # 0-255 colours, DP3's convention
+    task.close()
+
+
+def test_bad_input_is_refused_with_a_clear_message():
+    with pytest.raises(UnknownTaskError, match="unknown task 'stack'"):
+        collect.make_task("stack")
+    with pytest.raises(UnknownRobotError, match="unknown robot"):
+        collect.make_task("lift", "kuka")
+    with pytest.raises(UnknownTaskError, match="task 'drill' is for robot allegro, not 'gripper'"):
+        collect.make_task("drill", "gripper")
+    with pytest.raises(WorkcellError, match="control_hz"):
+        collect.TaskConfig(control_hz=0)
+    with pytest.raises(WorkcellError, match="action_mode"):
+        collect.TaskConfig(action_mode="velocity")
+    task = collect.make_task("lift", config=collect.TaskConfig(render=False))
+    task.reset(seed=0)
+    with pytest.raises(WorkcellError, match="must have 7 values"):
+        task.step(np.zeros(3))
+    with pytest.raises(WorkcellError, match="NaN"):
+        task.step(np.full(7, np.nan))
