@@ -10,7 +10,7 @@ from collect._gl import choose_gl_backend
 choose_gl_backend()
 
 from collect.camera import CameraConfig, DepthCamera  # noqa: E402
-from collect.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor  # noqa: E402
+from dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor  # noqa: E402
 from collect.robots import Robot, get_robot, list_robots, register_robot  # noqa: E402
 from collect.tasks import Task, TaskConfig, list_tasks, make_task  # noqa: E402
 

@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from collect.errors import InvalidCameraError
+from dataset.pointcloud import backproject
 
 #: MuJoCo's camera looks along −z with y up; OpenCV's looks along +z with y down.
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
@@ -112,25 +113,3 @@ class DepthCamera:
         self._depth.close()
         if self._rgb is not None:
             self._rgb.close()
-
-
-def backproject(
-    depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray, rays: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project z-depth (H, W) with OpenCV ``intrinsics`` and camera-to-world ``extrinsics`` into world points.
-
-    Returns (H*W, 3) float32 points and a boolean mask of the finite, positive depths (other points are garbage).
-    Standalone so that datasets can regenerate clouds from stored depth and camera metadata.
-    """
-    h, w = depth.shape
-    if rays is None:
-        k = np.asarray(intrinsics, dtype=np.float64)
-        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        rays = np.stack([(uu - k[0, 2]) / k[0, 0], (vv - k[1, 2]) / k[1, 1], np.ones_like(uu)], -1)
-    z = depth.reshape(-1).astype(np.float64)
-    valid = np.isfinite(z) & (z > 0)
-    z = np.where(valid, z, 0.0)
-    cam = rays.reshape(-1, 3) * z[:, None]
-    ext = np.asarray(extrinsics, dtype=np.float64)
-    world = cam @ ext[:3, :3].T + ext[:3, 3]
-    return world.astype(np.float32), valid

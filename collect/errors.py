@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataset.errors import InvalidCropError, InvalidPointCountError  # noqa: F401  (re-exported)
+
 
 class WorkcellError(Exception):
     """Base class of every error the simulated workcell raises on bad input."""
@@ -23,14 +25,6 @@ class UnknownTaskError(WorkcellError, KeyError):
 
 class InvalidCameraError(WorkcellError, ValueError):
     """Camera settings that cannot render (zero or negative resolution, bad field of view)."""
-
-
-class InvalidCropError(WorkcellError, ValueError):
-    """A crop box whose lower corner is not strictly below its upper corner, or not finite."""
-
-
-class InvalidPointCountError(WorkcellError, ValueError):
-    """A point count for farthest point sampling that is not a positive integer."""
 
 
 class RobotModelError(WorkcellError, ValueError):

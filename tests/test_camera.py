@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import collect
-from collect.camera import CameraConfig, DepthCamera, backproject
+from collect.camera import CameraConfig, DepthCamera
+from dataset.pointcloud import backproject
 from collect.errors import InvalidCameraError
 
 

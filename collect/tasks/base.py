@@ -19,7 +19,7 @@ import numpy as np
 from collect.camera import CameraConfig, DepthCamera
 from collect.errors import UnknownTaskError, WorkcellError
 from collect.ik import ArmIK
-from collect.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor
+from dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor
 from collect.robots import Robot, get_robot
 from collect.rotations import look_at_xyaxes, matrix_to_rotvec, rotvec_to_matrix
 

@@ -47,7 +47,7 @@ class Pour(Task):
             a = 2 * np.pi * i / N_WALL
             walls.append(
                 f'<geom class="object" type="box" size="{WALL_T} {half_w:.5f} {WALL_H}" '
-                f'pos="{BOWL_R * np.cos(a):.5f} {BOWL_R * np.sin(a):.5f} {WALL_H}" '
+                f'pos="{BOWL_R * np.cos(a):.5f} {BOWL_R * np.sin(a):.5f} {WALL_H + 0.002}" '
                 f'euler="0 0 {a:.5f}" mass="0.008" material="bowl"/>'
             )
         balls = "".join(
@@ -60,7 +60,7 @@ class Pour(Task):
             for i in range(N_BALLS)
         )
         cwalls = "".join(
-            f'<geom class="object" type="box" size="{sx} {sy} {BOX_H}" pos="{px} {py} {BOX_H}" mass="0.3" '
+            f'<geom class="object" type="box" size="{sx} {sy} {BOX_H}" pos="{px} {py} {BOX_H + 0.002}" mass="0.3" '
             f'material="container"/>'
             for (sx, sy, px, py) in [
                 (0.004, BOX_IN + 0.008, BOX_IN + 0.004, 0),

@@ -1,4 +1,5 @@
-"""Point-cloud processing shared by simulated and real cameras: crop box, optional voxel/outlier filtering, FPS.
+"""Point-cloud processing shared by simulated and real cameras: back-projection, crop box, optional voxel/outlier
+filtering, FPS. It lives in ``dataset`` so that stores can regenerate clouds from depth without the simulator.
 
 The order is: world-frame crop → (optional) voxel downsampling → (optional) statistical outlier removal → farthest
 point sampling to exactly N points, zero-padded when fewer survive (as DP3 does). Output is float32 (N, 3), or
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from collect.errors import InvalidCropError, InvalidPointCountError
+from dataset.errors import InvalidCropError, InvalidPointCountError
 
 
 @dataclass(frozen=True)
@@ -136,3 +137,25 @@ def _open3d_filter(pts: np.ndarray, cols: np.ndarray | None, cfg: PointCloudConf
     out = np.asarray(pc.points, dtype=np.float32)
     out_cols = (np.asarray(pc.colors, dtype=np.float32) * 255.0) if cols is not None else None
     return out, out_cols
+
+
+def backproject(
+    depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray, rays: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project z-depth (H, W) with OpenCV ``intrinsics`` and camera-to-world ``extrinsics`` into world points.
+
+    Returns (H*W, 3) float32 points and a boolean mask of the finite, positive depths (other points are garbage).
+    Standalone so that datasets can regenerate clouds from stored depth and camera metadata.
+    """
+    h, w = depth.shape
+    if rays is None:
+        k = np.asarray(intrinsics, dtype=np.float64)
+        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        rays = np.stack([(uu - k[0, 2]) / k[0, 0], (vv - k[1, 2]) / k[1, 1], np.ones_like(uu)], -1)
+    z = depth.reshape(-1).astype(np.float64)
+    valid = np.isfinite(z) & (z > 0)
+    z = np.where(valid, z, 0.0)
+    cam = rays.reshape(-1, 3) * z[:, None]
+    ext = np.asarray(extrinsics, dtype=np.float64)
+    world = cam @ ext[:3, :3].T + ext[:3, 3]
+    return world.astype(np.float32), valid
