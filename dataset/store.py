@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,8 +64,12 @@ COMPATIBILITY_KEYS = (
 )
 
 
-def compressor() -> numcodecs.Blosc:
+def compressor(zarr_format: int = 2) -> Any:
     """DP3's codec: Blosc zstd clevel 3 with byte shuffle (readable by the official code's numcodecs)."""
+    if zarr_format == 3:
+        from zarr.codecs import BloscCodec
+
+        return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
     return numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.SHUFFLE)
 
 
@@ -79,8 +84,11 @@ def _is_url(path: str) -> bool:
     return "://" in path
 
 
-def _describe(path: str | os.PathLike) -> str:
-    return str(path)
+def _storage_options(path: str, options: dict | None) -> dict | None:
+    """fsspec's local file system does not create folders unless asked; object stores need nothing."""
+    if path.startswith("file://") and options is None:
+        return {"auto_mkdir": True}
+    return options
 
 
 @dataclass(frozen=True)
@@ -106,13 +114,24 @@ def _open_group(path: str | os.PathLike, mode: str, storage_options: dict | None
     if not _is_url(p) and mode == "r" and not Path(p).exists():
         raise NotADatasetError(f"{p}: no such file or directory; give the path of a .zarr dataset")
     try:
-        return zarr.open_group(p, mode=mode, storage_options=storage_options, use_consolidated=False)
+        return zarr.open_group(
+            p, mode=mode, storage_options=_storage_options(p, storage_options) if _is_url(p) else None,
+            use_consolidated=False,
+        )
     except (FileNotFoundError, KeyError, ValueError, TypeError) as exc:
         raise NotADatasetError(f"{p}: not a zarr store ({exc}); give the path of a DP3 .zarr dataset") from exc
     except Exception as exc:  # zarr raises its own GroupNotFoundError etc.
         if type(exc).__name__ in ("GroupNotFoundError", "NodeNotFoundError", "ContainsArrayError"):
             raise NotADatasetError(f"{p}: not a zarr group; give the path of a DP3 .zarr dataset") from exc
         raise
+
+
+def _array_names(group: zarr.Group) -> list[str]:
+    """Array names of a group. A concurrent writer's atomic-rename temp files may show up in a listing; zarr warns
+    about them and skips them, which is right."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return sorted(group.array_keys())
 
 
 def committed_ends(ends: np.ndarray, n_frames: int) -> np.ndarray:
@@ -148,7 +167,7 @@ class Dataset:
             )
         self.data: zarr.Group = root["data"]
         self.meta: zarr.Group = root["meta"]
-        self.keys: list[str] = sorted(k for k, _ in self.data.arrays())
+        self.keys: list[str] = _array_names(self.data)
         lengths = {k: self.data[k].shape[0] for k in self.keys}
         self._raw_frames = min(lengths.values()) if lengths else 0
         raw_ends = self.meta["episode_ends"][:]
@@ -252,8 +271,9 @@ class DatasetWriter:
         self.path = path
         self.data: zarr.Group = root["data"]
         self.meta: zarr.Group = root["meta"]
+        self.zarr_format = int(root.metadata.zarr_format)
         ends = self.meta["episode_ends"][:]
-        lengths = [a.shape[0] for _, a in self.data.arrays()]
+        lengths = [self.data[k].shape[0] for k in _array_names(self.data)]
         self._ends = committed_ends(ends, min(lengths) if lengths else 0)
         self._truncate_partial()
 
@@ -273,7 +293,10 @@ class DatasetWriter:
             raise ValueError(f"zarr_format must be 2 or 3, got {zarr_format!r}")
         if not _is_url(p) and Path(p).exists() and not overwrite:
             raise IncompatibleDatasetError(f"{p} already exists; append to it, or pass overwrite=True to replace it")
-        root = zarr.open_group(p, mode="w", zarr_format=zarr_format, storage_options=storage_options)
+        root = zarr.open_group(
+            p, mode="w", zarr_format=zarr_format,
+            storage_options=_storage_options(p, storage_options) if _is_url(p) else None,
+        )
         attrs = {"schema_version": SCHEMA_VERSION, **dict(metadata)}
         attrs.setdefault("created", time.time())
         attrs.setdefault("software", software_versions())
@@ -281,8 +304,10 @@ class DatasetWriter:
         root.create_group("data")
         meta = root.create_group("meta")
         meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype="int64", compressors=None, fill_value=0)
-        for name, dtype in EPISODE_FIELDS.items():
-            meta.create_array(name, shape=(0,), chunks=(4096,), dtype=dtype, compressors=compressor())
+        with warnings.catch_warnings():  # zarr 3 has no v3 spec for fixed-length strings yet; it stores them fine
+            warnings.simplefilter("ignore")
+            for name, dtype in EPISODE_FIELDS.items():
+                meta.create_array(name, shape=(0,), chunks=(4096,), dtype=dtype, compressors=compressor(zarr_format))
         return cls(root, p)
 
     @classmethod
@@ -329,7 +354,8 @@ class DatasetWriter:
 
     def _truncate_partial(self) -> None:
         t, e = self.n_frames, self.n_episodes
-        for _, arr in self.data.arrays():
+        for name in _array_names(self.data):
+            arr = self.data[name]
             if arr.shape[0] != t:
                 arr.resize((t, *arr.shape[1:]))
         for name in [*EPISODE_FIELDS, "episode_ends"]:
@@ -361,7 +387,7 @@ class DatasetWriter:
                     shape=(0, *value.shape[1:]),
                     chunks=_chunks(value.shape[1:], value.dtype.itemsize),
                     dtype=value.dtype,
-                    compressors=compressor(),
+                    compressors=compressor(self.zarr_format),
                     fill_value=0,
                 )
             arr = self.data[key]
@@ -396,7 +422,7 @@ class DatasetWriter:
             raise InvalidEpisodeError(f"{where}: episode arrays have mismatched lengths ({detail}); all need T frames")
         if length <= 0:
             raise InvalidEpisodeError(f"{where}: the episode has no frames")
-        existing = {k for k, _ in self.data.arrays()}
+        existing = set(_array_names(self.data))
         if existing and set(frames) != existing:
             missing = sorted(existing - set(frames))
             extra = sorted(set(frames) - existing)

@@ -1,0 +1,356 @@
+"""Dataset tools behind ``dp3-dataset``: info, validate, stats, delete, merge, reprocess and exports.
+
+Every tool that changes data writes a complete new store first and only then swaps it in (keeping the original as
+a backup unless told otherwise), so a failure or a kill leaves the original untouched.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dataset.errors import CorruptDatasetError, DatasetError, IncompatibleDatasetError
+from dataset.mcap_log import McapLogger
+from dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, backproject
+from dataset.store import COMPATIBILITY_KEYS, Dataset, DatasetWriter, check_compatible, open_dataset
+
+Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
+
+
+def _no_progress(it: Iterable[Any], total: int, desc: str) -> Iterable[Any]:
+    return it
+
+
+def tqdm_progress(it: Iterable[Any], total: int, desc: str) -> Iterable[Any]:
+    from tqdm import tqdm
+
+    return tqdm(it, total=total, desc=desc, unit="ep", leave=False)
+
+
+# ---- inspection -------------------------------------------------------------------------------------------------
+
+
+def info(ds: Dataset) -> dict[str, Any]:
+    lengths = ds.episode_lengths
+    eps = ds.episodes()
+    succ = [e.success for e in eps]
+    return {
+        "path": ds.path,
+        "zarr_format": int(ds.root.metadata.zarr_format),
+        "episodes": ds.n_episodes,
+        "frames": ds.n_frames,
+        "length": {"min": int(lengths.min()), "mean": float(lengths.mean()), "max": int(lengths.max())}
+        if len(lengths) else None,
+        "success_rate": float(np.mean(succ)) if succ else None,
+        "sources": sorted({e.source for e in eps if e.source}),
+        "partial_data_ignored": ds.has_partial,
+        "arrays": {
+            k: {"shape": list(ds.data[k].shape), "dtype": str(np.dtype(ds.data[k].dtype)),
+                "chunks": list(ds.data[k].chunks)}
+            for k in ds.keys
+        },
+        "metadata": ds.attrs,
+    }
+
+
+def validate(path: str | os.PathLike, storage_options: dict | None = None) -> list[str]:
+    """Problems found in a store (an empty list means it is valid). Reads every chunk once."""
+    p = str(path)
+    try:
+        ds = open_dataset(p, storage_options)
+    except DatasetError as exc:
+        return [str(exc)]
+    problems: list[str] = []
+    raw_ends = np.asarray(ds.meta["episode_ends"][:])
+    if len(raw_ends) != ds.n_episodes:
+        problems.append(
+            f"{p}: meta/episode_ends has {len(raw_ends) - ds.n_episodes} entries after the last valid one "
+            f"(not increasing, or beyond the data); an interrupted append? they are ignored, and the next append "
+            f"overwrites them"
+        )
+    if ds.n_episodes == 0:
+        problems.append(f"{p}: the dataset has no episodes")
+    for k in ds.keys:
+        n = ds.data[k].shape[0]
+        if n < ds.n_frames:
+            problems.append(f"{p}: data/{k} has {n} frames but episode_ends says {ds.n_frames}")
+        elif n > ds.n_frames:
+            problems.append(f"{p}: data/{k} has {n - ds.n_frames} frames past the last committed episode (ignored)")
+    for name in ("seed", "success", "source", "duration", "start_time"):
+        if name in ds.meta and ds.meta[name].shape[0] < ds.n_episodes:
+            problems.append(f"{p}: meta/{name} has {ds.meta[name].shape[0]} rows for {ds.n_episodes} episodes")
+    for k in ds.keys:
+        arr = ds.data[k]
+        step = max(arr.chunks[0], 1) * 10
+        for s in range(0, ds.n_frames, step):
+            e = min(s + step, ds.n_frames)
+            try:
+                block = np.asarray(arr[s:e])
+            except Exception as exc:
+                problems.append(f"{p}: data/{k} frames {s}-{e} cannot be decoded ({type(exc).__name__}): corrupt chunk")
+                continue
+            if block.dtype.kind == "f":
+                bad = ~np.isfinite(block.reshape(len(block), -1)).all(axis=1)
+                if bad.any():
+                    problems.append(f"{p}: data/{k} has NaN/inf at frame {s + int(np.argmax(bad))}")
+    meta = ds.attrs
+    spec = ds.frame_spec()
+    if "point_cloud" in spec and meta.get("num_points") not in (None, spec["point_cloud"][0][0]):
+        problems.append(f"{p}: metadata num_points={meta['num_points']} but data/point_cloud has "
+                        f"{spec['point_cloud'][0][0]} points")
+    for key, names in (("state", "state_names"), ("action", "action_names")):
+        if key in spec and meta.get(names) is not None and len(meta[names]) != spec[key][0][0]:
+            problems.append(f"{p}: metadata {names} has {len(meta[names])} names but data/{key} has "
+                            f"{spec[key][0][0]} dimensions")
+    cam = meta.get("camera") or {}
+    if "depth" in spec and cam.get("width") and tuple(spec["depth"][0]) != (cam["height"], cam["width"]):
+        problems.append(f"{p}: metadata camera is {cam['width']}x{cam['height']} but data/depth frames are "
+                        f"{spec['depth'][0][1]}x{spec['depth'][0][0]}")
+    return problems
+
+
+def stats(ds: Dataset, keys: Iterable[str] | None = None) -> dict[str, dict[str, Any]]:
+    """Per-dimension min / max / mean / std of each key; clouds are summarised per xyz axis without padding."""
+    out: dict[str, dict[str, Any]] = {}
+    for k in keys or ds.keys:
+        a = ds.load([k])[k]
+        if a.dtype.kind not in "fiub" or a.ndim == 0:
+            continue
+        if k == "point_cloud":
+            flat = a.reshape(-1, a.shape[-1])
+            real = np.abs(flat[:, :3]).sum(axis=1) > 0
+            out[k] = {"padding_fraction": float(1.0 - real.mean()), **_moments(flat[real][:, :3])}
+        elif a.ndim <= 2:
+            out[k] = _moments(a.reshape(len(a), -1).astype(np.float64))
+        else:
+            out[k] = _moments(a.reshape(-1, 1).astype(np.float64))
+    return out
+
+
+def _moments(a: np.ndarray) -> dict[str, list[float]]:
+    if len(a) == 0:
+        return {"min": [], "max": [], "mean": [], "std": []}
+    return {"min": a.min(0).tolist(), "max": a.max(0).tolist(), "mean": a.mean(0).tolist(), "std": a.std(0).tolist()}
+
+
+# ---- rewriting ----------------------------------------------------------------------------------------------
+
+
+def copy_episodes(
+    src: Dataset,
+    writer: DatasetWriter,
+    indices: Sequence[int],
+    transform: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,
+    progress: Progress = _no_progress,
+    desc: str = "copy",
+) -> None:
+    for i in progress(indices, len(indices), desc):
+        frames = src.episode(i)
+        if transform is not None:
+            frames = transform(frames)
+        e = src.episode_info(i)
+        writer.add_episode(frames, seed=e.seed, success=e.success, source=e.source, start_time=e.start_time,
+                           duration=e.duration)
+
+
+def _sibling(path: str, tag: str) -> str:
+    p = Path(path)
+    return str(p.with_name(f"{p.name}.{tag}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"))
+
+
+def _rewrite(path: str, build: Callable[[str], None], backup: bool) -> str | None:
+    """Build a replacement store beside ``path``, then swap it in. Returns the backup path (or None)."""
+    tmp = _sibling(path, "tmp")
+    try:
+        build(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    bak = _sibling(path, "bak")
+    os.replace(path, bak)
+    os.replace(tmp, path)
+    if not backup:
+        shutil.rmtree(bak)
+        return None
+    return bak
+
+
+def delete_episodes(
+    path: str | os.PathLike, episodes: Iterable[int], *, backup: bool = True, progress: Progress = _no_progress
+) -> tuple[list[int], str | None]:
+    """Remove exactly the named episodes (indices as shown by ``info``). Returns (deleted, backup path)."""
+    p = str(path)
+    ds = open_dataset(p)
+    wanted = sorted(set(int(e) for e in episodes))
+    if not wanted:
+        raise DatasetError(f"{p}: name at least one episode to delete")
+    bad = [e for e in wanted if not 0 <= e < ds.n_episodes]
+    if bad:
+        raise DatasetError(f"{p}: episodes {bad} do not exist (valid: 0-{ds.n_episodes - 1}); nothing was deleted")
+    keep = [i for i in range(ds.n_episodes) if i not in set(wanted)]
+
+    def build(tmp: str) -> None:
+        w = DatasetWriter.create(tmp, ds.attrs, zarr_format=int(ds.root.metadata.zarr_format))
+        copy_episodes(ds, w, keep, progress=progress, desc="rewrite")
+
+    return wanted, _rewrite(p, build, backup)
+
+
+def merge(inputs: Sequence[str | os.PathLike], out: str | os.PathLike, *, progress: Progress = _no_progress) -> int:
+    """Concatenate datasets with the same layout and metadata into a new store at ``out``."""
+    if len(inputs) < 2:
+        raise DatasetError("merge needs at least two input datasets")
+    o = str(out)
+    if Path(o).exists():
+        raise DatasetError(f"{o} already exists; merge writes a new dataset, choose another -o path")
+    sets = [open_dataset(p) for p in inputs]
+    first = sets[0]
+    for ds in sets[1:]:
+        check_compatible(first.attrs, {k: v for k, v in ds.attrs.items() if k in COMPATIBILITY_KEYS}, where=ds.path)
+        if ds.frame_spec() != first.frame_spec():
+            raise IncompatibleDatasetError(
+                f"{ds.path}: its arrays {ds.frame_spec()} differ from {first.path}'s {first.frame_spec()}"
+            )
+
+    def build(tmp: str) -> None:
+        w = DatasetWriter.create(tmp, {**first.attrs, "merged_from": [str(p) for p in inputs]})
+        for ds in sets:
+            copy_episodes(ds, w, list(range(ds.n_episodes)), progress=progress, desc=f"merge {Path(ds.path).name}")
+
+    tmp = _sibling(o, "tmp")
+    try:
+        build(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    os.replace(tmp, o)
+    return sum(ds.n_episodes for ds in sets)
+
+
+def reprocess(
+    path: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    crop: CropBox | None = None,
+    num_points: int | None = None,
+    use_rgb: bool = False,
+    progress: Progress = _no_progress,
+) -> int:
+    """Regenerate every frame's cloud from stored depth and camera metadata into a new store at ``out``."""
+    p, o = str(path), str(out)
+    ds = open_dataset(p)
+    if Path(o).exists():
+        raise DatasetError(f"{o} already exists; reprocess writes a new dataset, choose another output path")
+    cam = ds.attrs.get("camera") or {}
+    if "depth" not in ds.keys or "intrinsics" not in cam or "extrinsics" not in cam:
+        raise DatasetError(f"{p}: reprocessing needs data/depth and camera intrinsics/extrinsics in the metadata")
+    if use_rgb and "img" not in ds.keys:
+        raise DatasetError(f"{p}: --rgb needs data/img (record with RGB on)")
+    old_crop = ds.attrs.get("crop_box")
+    crop = crop or (CropBox(tuple(old_crop[0]), tuple(old_crop[1])) if old_crop else None)
+    n = num_points or int(ds.attrs.get("num_points") or ds.data["point_cloud"].shape[1])
+    proc = PointCloudProcessor(PointCloudConfig(num_points=n, crop=crop, use_rgb=use_rgb))
+    k, ext = np.asarray(cam["intrinsics"]), np.asarray(cam["extrinsics"])
+
+    def transform(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        clouds = []
+        for t, depth in enumerate(frames["depth"]):
+            pts, valid = backproject(depth, k, ext)
+            colors = frames["img"][t].reshape(-1, 3)[valid] if use_rgb else None
+            clouds.append(proc(pts[valid], colors))
+        return {**frames, "point_cloud": np.stack(clouds)}
+
+    meta = {**ds.attrs, "num_points": n, "point_channels": proc.config.channels,
+            "crop_box": crop.as_list() if crop else None, "reprocessed_from": p}
+    tmp = _sibling(o, "tmp")
+    try:
+        w = DatasetWriter.create(tmp, meta)
+        copy_episodes(ds, w, list(range(ds.n_episodes)), transform=transform, progress=progress, desc="reprocess")
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    os.replace(tmp, o)
+    return ds.n_episodes
+
+
+# ---- exports ------------------------------------------------------------------------------------------------
+
+
+def export_mcap(path: str | os.PathLike, out: str | os.PathLike, *, progress: Progress = _no_progress) -> int:
+    """Write the dataset as one of our MCAP logs (opens in Foxglove; `import-mcap` reads it back)."""
+    ds = open_dataset(path)
+    hz = float(ds.attrs.get("control_hz") or 10.0)
+    state_names = ds.attrs.get("state_names") or []
+    action_names = ds.attrs.get("action_names") or []
+    cam = ds.attrs.get("camera") or {}
+    tmp = f"{out}.tmp-{os.getpid()}"
+    t = 0.0
+    with McapLogger(tmp, {k: v for k, v in ds.attrs.items()}) as log:
+        for i in progress(range(ds.n_episodes), ds.n_episodes, "export"):
+            e = ds.episode_info(i)
+            frames = ds.episode(i)
+            log.log_event(t, "start", i, e.seed)
+            if "intrinsics" in cam:
+                log.log_calibration(t, np.asarray(cam["intrinsics"]), cam["width"], cam["height"])
+            for f in range(e.length):
+                tf = t + f / hz
+                if "point_cloud" in frames:
+                    log.log_point_cloud(tf, frames["point_cloud"][f])
+                if "depth" in frames:
+                    log.log_depth(tf, frames["depth"][f])
+                if "img" in frames:
+                    log.log_rgb(tf, frames["img"][f])
+                if "joint_pos" in frames:
+                    log.log_joint_state(tf, ds.attrs.get("joint_names") or [], frames["joint_pos"][f],
+                                        frames["joint_vel"][f] if "joint_vel" in frames else None)
+                if "state" in frames:
+                    log.log_vector("/robot/state", tf, state_names, frames["state"][f])
+                if "action" in frames:
+                    log.log_vector("/robot/action", tf, action_names, frames["action"][f])
+            t += e.length / hz
+            log.log_event(t, "save", i, e.seed, e.success)
+            t += 1.0
+    os.replace(tmp, out)
+    return ds.n_episodes
+
+
+def export_ply(
+    path: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    episodes: Sequence[int] | None = None,
+    *,
+    fmt: str = "ply",
+    progress: Progress = _no_progress,
+) -> list[str]:
+    """Write each frame's cloud (padding removed) as PLY or PCD through open3d; returns the file names."""
+    import open3d as o3d
+
+    if fmt not in ("ply", "pcd"):
+        raise DatasetError(f"format must be ply or pcd, got {fmt!r}")
+    ds = open_dataset(path)
+    if "point_cloud" not in ds.keys:
+        raise DatasetError(f"{path}: no data/point_cloud to export")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    chosen = list(range(ds.n_episodes)) if episodes is None else [int(e) for e in episodes]
+    for e in chosen:
+        ds.episode_info(e)  # raises IndexError for a bad index
+    files = []
+    for e in progress(chosen, len(chosen), "export"):
+        clouds = ds.episode(e, ["point_cloud"])["point_cloud"]
+        for f, cloud in enumerate(clouds):
+            real = cloud[np.abs(cloud[:, :3]).sum(axis=1) > 0]
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(real[:, :3].astype(np.float64)))
+            if cloud.shape[1] >= 6:
+                pc.colors = o3d.utility.Vector3dVector(np.clip(real[:, 3:6] / 255.0, 0, 1).astype(np.float64))
+            name = out / f"episode{e:04d}_frame{f:05d}.{fmt}"
+            if not o3d.io.write_point_cloud(str(name), pc, write_ascii=False):
+                raise CorruptDatasetError(f"open3d could not write {name}")
+            files.append(str(name))
+    return files
