@@ -168,7 +168,8 @@ class Dataset:
         self.data: zarr.Group = root["data"]
         self.meta: zarr.Group = root["meta"]
         self.keys: list[str] = _array_names(self.data)
-        lengths = {k: self.data[k].shape[0] for k in self.keys}
+        self._arrays: dict[str, zarr.Array] = {k: self.data[k] for k in self.keys}  # opened once
+        lengths = {k: a.shape[0] for k, a in self._arrays.items()}
         self._raw_frames = min(lengths.values()) if lengths else 0
         raw_ends = self.meta["episode_ends"][:]
         self.episode_ends = committed_ends(raw_ends, self._raw_frames)
@@ -176,6 +177,9 @@ class Dataset:
         self.n_frames = int(self.episode_ends[-1]) if self.n_episodes else 0
         self.has_partial = bool(len(raw_ends) > self.n_episodes or max(lengths.values(), default=0) > self.n_frames)
         self.attrs: dict[str, Any] = self._metadata()
+        meta_names = set(_array_names(self.meta))
+        # Per-episode metadata is small: read it once.
+        self._episode_meta = {n: self.meta[n][: self.n_episodes] for n in EPISODE_FIELDS if n in meta_names}
 
     # ---- metadata -----------------------------------------------------------------------------------------------
     def _metadata(self) -> dict[str, Any]:
@@ -185,17 +189,17 @@ class Dataset:
         # An official DP3 store: infer what we can from the arrays.
         out: dict[str, Any] = {"schema_version": 0, "source_format": "dp3-official", "robot": None, "task": None}
         if "point_cloud" in self.keys:
-            n, c = self.data["point_cloud"].shape[1:3]
+            n, c = self._arrays["point_cloud"].shape[1:3]
             out.update(num_points=int(n), point_channels=int(c))
         for key, names in (("state", "state_names"), ("action", "action_names")):
             if key in self.keys:
-                out[names] = [f"{key}_{i}" for i in range(self.data[key].shape[1])]
+                out[names] = [f"{key}_{i}" for i in range(self._arrays[key].shape[1])]
         out["control_hz"] = 10.0
         return out
 
     def frame_spec(self) -> dict[str, tuple[tuple[int, ...], str]]:
         """Per-key frame shape and dtype."""
-        return {k: (tuple(self.data[k].shape[1:]), str(np.dtype(self.data[k].dtype))) for k in self.keys}
+        return {k: (tuple(a.shape[1:]), str(np.dtype(a.dtype))) for k, a in self._arrays.items()}
 
     # ---- episodes -----------------------------------------------------------------------------------------------
     @property
@@ -211,9 +215,9 @@ class Dataset:
         i = self._check_index(i)
         start = int(self.episode_ends[i - 1]) if i else 0
         fields: dict[str, Any] = {}
-        for name, dtype in EPISODE_FIELDS.items():
-            if name in self.meta and self.meta[name].shape[0] > i:
-                v = self.meta[name][i]
+        for name, values in self._episode_meta.items():
+            if len(values) > i:
+                v = values[i]
                 fields[name] = v.item() if hasattr(v, "item") else v
         if "success" in fields:
             fields["success"] = bool(fields["success"])
@@ -238,7 +242,7 @@ class Dataset:
         if key not in self.keys:
             raise KeyError(f"{self.path}: no data/{key} (keys: {', '.join(self.keys)})")
         try:
-            return np.asarray(self.data[key][start:end])
+            return np.asarray(self._arrays[key][start:end])
         except Exception as exc:
             raise CorruptDatasetError(
                 f"{self.path}: data/{key} frames {start}-{end} cannot be read ({type(exc).__name__}: {exc}); "
@@ -272,8 +276,11 @@ class DatasetWriter:
         self.data: zarr.Group = root["data"]
         self.meta: zarr.Group = root["meta"]
         self.zarr_format = int(root.metadata.zarr_format)
-        ends = self.meta["episode_ends"][:]
-        lengths = [self.data[k].shape[0] for k in _array_names(self.data)]
+        # Array handles are opened once: each lookup in a group re-reads its metadata file.
+        self._arrays: dict[str, zarr.Array] = {k: self.data[k] for k in _array_names(self.data)}
+        self._meta_arrays: dict[str, zarr.Array] = {k: self.meta[k] for k in _array_names(self.meta)}
+        ends = self._meta_arrays["episode_ends"][:]
+        lengths = [a.shape[0] for a in self._arrays.values()]
         self._ends = committed_ends(ends, min(lengths) if lengths else 0)
         self._truncate_partial()
 
@@ -354,13 +361,13 @@ class DatasetWriter:
 
     def _truncate_partial(self) -> None:
         t, e = self.n_frames, self.n_episodes
-        for name in _array_names(self.data):
-            arr = self.data[name]
+        for arr in self._arrays.values():
             if arr.shape[0] != t:
                 arr.resize((t, *arr.shape[1:]))
         for name in [*EPISODE_FIELDS, "episode_ends"]:
-            if name in self.meta and self.meta[name].shape[0] != e:
-                self.meta[name].resize((e,))
+            arr = self._meta_arrays.get(name)
+            if arr is not None and arr.shape[0] != e:
+                arr.resize((e,))
 
     # ---- appending ----------------------------------------------------------------------------------------------
     def add_episode(
@@ -381,8 +388,8 @@ class DatasetWriter:
         length = self._validate(frames)
         t0 = self.n_frames
         for key, value in frames.items():
-            if key not in self.data:
-                self.data.create_array(
+            if key not in self._arrays:
+                self._arrays[key] = self.data.create_array(
                     key,
                     shape=(0, *value.shape[1:]),
                     chunks=_chunks(value.shape[1:], value.dtype.itemsize),
@@ -390,7 +397,7 @@ class DatasetWriter:
                     compressors=compressor(self.zarr_format),
                     fill_value=0,
                 )
-            arr = self.data[key]
+            arr = self._arrays[key]
             arr.resize((t0 + length, *arr.shape[1:]))
             arr[t0 : t0 + length] = value
         e = self.n_episodes
@@ -402,10 +409,10 @@ class DatasetWriter:
             "start_time": float(start_time if start_time is not None else time.time()),
         }
         for name, value in row.items():
-            arr = self.meta[name]
+            arr = self._meta_arrays[name]
             arr.resize((e + 1,))
             arr[e] = value
-        ends = self.meta["episode_ends"]
+        ends = self._meta_arrays["episode_ends"]
         ends.resize((e + 1,))
         ends[e] = t0 + length  # the commit point
         self._ends = np.append(self._ends, t0 + length)
@@ -422,7 +429,7 @@ class DatasetWriter:
             raise InvalidEpisodeError(f"{where}: episode arrays have mismatched lengths ({detail}); all need T frames")
         if length <= 0:
             raise InvalidEpisodeError(f"{where}: the episode has no frames")
-        existing = set(_array_names(self.data))
+        existing = set(self._arrays)
         if existing and set(frames) != existing:
             missing = sorted(existing - set(frames))
             extra = sorted(set(frames) - existing)
@@ -431,7 +438,7 @@ class DatasetWriter:
             )
         for key, value in frames.items():
             if key in existing:
-                arr = self.data[key]
+                arr = self._arrays[key]
                 if tuple(arr.shape[1:]) != value.shape[1:] or np.dtype(arr.dtype) != value.dtype:
                     raise IncompatibleDatasetError(
                         f"{where}: data/{key} frames are {value.shape[1:]} {value.dtype}, the store has "
