@@ -418,6 +418,20 @@ class DatasetWriter:
         self._ends = np.append(self._ends, t0 + length)
         return e
 
+    def pop_episode(self) -> int:
+        """Remove the last committed episode (for "re-record the last one"); returns the remaining count.
+
+        ``episode_ends`` shrinks first — that is the commit point — so a kill leaves either the old or the new
+        state; the episode's frames become trailing partial data that the next append overwrites.
+        """
+        if not self.n_episodes:
+            raise InvalidEpisodeError(f"{self.path}: there is no episode to remove")
+        e = self.n_episodes - 1
+        self._meta_arrays["episode_ends"].resize((e,))
+        self._ends = self._ends[:e]
+        self._truncate_partial()
+        return e
+
     def _validate(self, frames: dict[str, np.ndarray]) -> int:
         where = self.path
         if not frames:

@@ -1,0 +1,170 @@
+"""``dp3-collect``: record demonstrations into a DP3 dataset, by keyboard, by hand tracking or by scripted expert.
+
+Examples::
+
+    dp3-collect --robot gripper --source scripted --episodes 10          # headless, the task's expert
+    dp3-collect --robot gripper                                           # keyboard teleop, browser view
+    dp3-collect --robot allegro --task drill --source scripted --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from collect._gl import choose_gl_backend
+
+choose_gl_backend()
+
+from collect.camera import CameraConfig  # noqa: E402
+from collect.errors import WorkcellError  # noqa: E402
+from collect.recording import dataset_metadata, log_episode, mcap_path_for  # noqa: E402
+from collect.robots import get_robot, list_robots  # noqa: E402
+from collect.tasks import default_task, list_tasks, make_task  # noqa: E402
+from collect.tasks.base import TaskConfig  # noqa: E402
+from dataset.errors import DatasetError  # noqa: E402
+from dataset.mcap_log import McapLogger  # noqa: E402
+from dataset.store import DatasetWriter, open_dataset  # noqa: E402
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="dp3-collect", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--robot", default="gripper", help=f"robot ({', '.join(list_robots())}); default gripper")
+    ap.add_argument("--task", help="task (default: the robot's short task: lift for gripper, hand_lift for allegro)")
+    ap.add_argument("--out", help="dataset path (default data/<task>.zarr); an existing dataset is appended to")
+    ap.add_argument("--source", choices=("keyboard", "hand", "scripted"),
+                    help="who drives the robot (default: keyboard for gripper, hand for allegro)")
+    ap.add_argument("--episodes", type=int, help="episodes to save (scripted: default 10; teleop: until quit)")
+    ap.add_argument("--seed", type=int, help="first scene seed (default 0, or after the dataset's last seed)")
+    ap.add_argument("--control-hz", type=float, default=10.0)
+    ap.add_argument("--port", type=int, default=8080, help="browser view port (teleop)")
+    ap.add_argument("--host", default="127.0.0.1", help="browser view address (default: this machine only)")
+    ap.add_argument("--no-browser", action="store_true", help="teleop from the terminal only")
+    ap.add_argument("--workers", type=int, default=1, help="scripted: parallel worker processes")
+    ap.add_argument("--keep-failures", action="store_true", help="also keep episodes the task's detector failed")
+    ap.add_argument("--no-mcap", action="store_true", help="do not write the raw MCAP session log")
+    ap.add_argument("--width", type=int, default=84, help="depth camera width (px)")
+    ap.add_argument("--height", type=int, default=84, help="depth camera height (px)")
+    ap.add_argument("--rgb", action="store_true", help="also record RGB images (data/img)")
+    ap.add_argument("--num-points", type=int, default=1024, help="points per cloud after FPS (512 or 1024)")
+    ap.add_argument("--hand-source", help="hand tracking input: webcam:0, video:PATH, file:PATH, visionpro:IP")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _run(args)
+    except (WorkcellError, DatasetError, ValueError) as exc:
+        print(f"dp3-collect: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("dp3-collect: interrupted; every saved episode is in the dataset", file=sys.stderr)
+        return 130
+
+
+def _run(args: argparse.Namespace) -> int:
+    robot = get_robot(args.robot)
+    task_name = args.task or default_task(robot.name)
+    if task_name not in list_tasks(robot.name):
+        make_task(task_name, robot.name, TaskConfig(render=False))  # raises the precise error
+    source = args.source or ("hand" if robot.kind == "hand" else "keyboard")
+    if source == "hand":
+        print("dp3-collect: error: the hand-tracking source is not available yet (retargeting lands with issue #5); "
+              "use --source keyboard or --source scripted", file=sys.stderr)
+        return 2
+    if args.episodes is not None and args.episodes <= 0:
+        raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    if args.workers <= 0:
+        raise ValueError(f"--workers must be positive, got {args.workers}")
+    out = Path(args.out or f"data/{task_name}.zarr")
+    config = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
+                        num_points=args.num_points, terminate_on_success=(source == "scripted"))
+    task = make_task(task_name, robot.name, config)
+    meta = dataset_metadata(task)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    writer = DatasetWriter.open_or_create(out, meta)
+    first_seed = args.seed
+    if first_seed is None:
+        first_seed = 0
+        if writer.n_episodes:
+            seeds = [e.seed for e in open_dataset(out).episodes()]
+            first_seed = max(seeds) + 1
+    resumed = writer.n_episodes
+    log = None if args.no_mcap else McapLogger(mcap_path_for(out), meta)
+    try:
+        if source == "scripted":
+            task.close()
+            return _scripted(args, task_name, robot.name, config, writer, log, first_seed, out, resumed)
+        return _teleop(args, task, writer, log, first_seed, out, source)
+    finally:
+        if log is not None:
+            log.close()
+
+
+def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resumed) -> int:
+    from tqdm import tqdm
+
+    from collect.scripted import scripted_episodes
+
+    n = args.episodes or 10
+    t_start = time.perf_counter()
+    attempts = {"n": 0, "failed": 0}
+
+    def on_attempt(r):
+        attempts["n"] += 1
+        attempts["failed"] += not r.success
+
+    bar = tqdm(total=n, desc=f"{task_name} ({robot})", unit="ep", disable=None)
+    log_task = make_task(task_name, robot, TaskConfig(render=False)) if log else None
+    t_log = 0.0
+    for r in scripted_episodes(task_name, robot, config, first_seed=first_seed, episodes=n, workers=args.workers,
+                               keep_failures=args.keep_failures, on_attempt=on_attempt):
+        idx = writer.add_episode(r.frames, seed=r.seed, success=r.success, source="scripted",
+                                 start_time=r.start_time, duration=r.duration)
+        if log is not None:
+            t_log = log_episode(log, log_task, r.frames, idx, r.seed, r.success, t_log) + 1.0
+        bar.update(1)
+        bar.set_postfix(failed=attempts["failed"])
+    bar.close()
+    wall = time.perf_counter() - t_start
+    saved = writer.n_episodes - resumed
+    print(f"saved {saved} episodes to {out} ({writer.n_episodes} in total) in {wall:.1f} s; "
+          f"{attempts['failed']} of {attempts['n']} expert attempts failed and were "
+          f"{'kept' if args.keep_failures else 'skipped'}")
+    if log is not None:
+        print(f"session log: {log.path}")
+    if saved < n:
+        print(f"dp3-collect: error: only {saved} of {n} episodes succeeded", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _teleop(args, task, writer, log, first_seed, out, source) -> int:
+    from collect.live import LiveCollector
+    from collect.terminal import TerminalKeys
+
+    use_terminal = TerminalKeys.available()
+    if args.no_browser and not use_terminal:
+        raise ValueError("keyboard teleop needs a terminal (stdin is not a TTY) or the browser view")
+    terminal = TerminalKeys() if use_terminal else None
+    collector = LiveCollector(task, writer, log, first_seed=first_seed, source=source,
+                              keep_failures=args.keep_failures, max_episodes=args.episodes,
+                              port=None if args.no_browser else args.port, host=args.host, terminal=terminal)
+    if collector.server is not None:
+        print(f"browser view: {collector.url}", flush=True)
+    print(f"recording {task.name} with {task.robot.name} into {out} ({writer.n_episodes} episodes so far); "
+          f"B start · Enter save · X discard · Z re-record · P reset · Esc quit", flush=True)
+    if terminal is not None:
+        with terminal:
+            status = collector.run()
+    else:
+        status = collector.run()
+    print(f"saved {status.saved} episodes to {out} ({writer.n_episodes} in total)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,286 @@
+"""`LiveCollector`: interactive recording at a fixed control rate, driven from the terminal and the browser.
+
+Each control tick: drain key events (terminal reader, browser hotkeys and buttons) → integrate the teleop target →
+step the task with it → append the observation/action to the episode buffer while recording → refresh the browser
+view (policy cloud, robot and objects, depth image, status). The episode lifecycle is start (B), save (Enter),
+discard (X), re-record the last saved one (Z), reset the scene with a new seed (P), quit (Esc). When the task's
+detector reports success during a recording, the episode is saved automatically and marked successful; a manual
+save of an unsuccessful episode is kept (marked failed) only with ``keep_failures``.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from collect.recording import EpisodeBuffer, log_step
+from collect.tasks.base import Task
+from collect.teleop import COMMAND_KEYS, KEY_HELP, MOTION_KEYS, HeldKeys, TeleopTarget
+from dataset.mcap_log import McapLogger
+from dataset.store import DatasetWriter
+
+BROWSER_HOTKEYS = {  # viser hotkey name -> our key name (no W/A/S/D/Q/E or arrows: those move the camera)
+    **{k.upper(): k for k in MOTION_KEYS if len(k) == 1},
+    "space": "space", "C": "c", "V": "v", "M": "m", "N": "n", "B": "b", "enter": "enter", "X": "x", "Z": "z",
+    "P": "p",
+}
+
+
+@dataclass
+class Status:
+    recording: bool = False
+    episode: int = 0
+    length: int = 0
+    success: bool = False
+    saved: int = 0
+    seed: int = 0
+    message: str = ""
+    quit: bool = False
+
+
+class LiveCollector:
+    """Runs the teleop loop until quit (or ``max_episodes`` saved)."""
+
+    def __init__(
+        self,
+        task: Task,
+        writer: DatasetWriter,
+        log: McapLogger | None,
+        *,
+        first_seed: int = 0,
+        source: str = "keyboard",
+        keep_failures: bool = False,
+        max_episodes: int | None = None,
+        port: int | None = 8080,
+        host: str = "127.0.0.1",
+        terminal=None,
+        out=print,
+    ) -> None:
+        self.task = task
+        self.writer = writer
+        self.log = log
+        self.source = source
+        self.keep_failures = keep_failures
+        self.max_episodes = max_episodes
+        self.terminal = terminal
+        self.out = out
+        self.events: queue.Queue[tuple[str, str]] = queue.Queue()
+        self.held = HeldKeys()
+        self.status = Status(episode=writer.n_episodes, seed=first_seed)
+        self.buffer: EpisodeBuffer | None = None
+        self.obs: dict[str, np.ndarray] | None = None
+        self.target: TeleopTarget | None = None
+        self.server = None
+        self.view = None
+        self.tick_times: list[float] = []
+        self._lock = threading.Lock()
+        self._reset_scene(first_seed)
+        if port is not None:
+            self._start_browser(host, port)
+
+    # ---- scene and lifecycle ----------------------------------------------------------------------------------
+    def _reset_scene(self, seed: int) -> None:
+        self.obs, _ = self.task.reset(seed=seed)
+        pos, rot = self.task.tcp_pose()
+        self.target = TeleopTarget(position=pos, rotation=rot, tool_open=self.task.tool_high.copy(),
+                                   tool_closed=self.task.tool_low.copy())
+        self.status.seed = seed
+        self.status.success = False
+
+    def handle(self, command: str) -> None:
+        st = self.status
+        if command == "start":
+            if not st.recording:
+                self.buffer = EpisodeBuffer()
+                st.recording, st.length, st.success = True, 0, False
+                st.message = f"recording episode {st.episode} (seed {st.seed})"
+                if self.log:
+                    self.log.log_event(time.time(), "start", st.episode, st.seed)
+        elif command == "save":
+            self._save(auto=False)
+        elif command == "discard":
+            if st.recording:
+                st.recording = False
+                self.buffer = None
+                st.message = f"discarded episode {st.episode}"
+                if self.log:
+                    self.log.log_event(time.time(), "discard", st.episode, st.seed)
+        elif command == "rerecord":
+            if st.recording:
+                self.handle("discard")
+            elif self.writer.n_episodes:
+                remaining = self.writer.pop_episode()
+                st.saved = max(0, st.saved - 1)
+                st.episode = remaining
+                st.message = f"dropped episode {remaining}; record it again (B)"
+                if self.log:
+                    self.log.log_event(time.time(), "discard", remaining, -1)
+        elif command == "reset":
+            if st.recording:
+                self.handle("discard")
+            self._reset_scene(st.seed + 1)
+            st.message = f"new scene, seed {st.seed}"
+        elif command == "quit":
+            if st.recording:
+                self.handle("discard")
+            st.quit = True
+        else:
+            self.target.command(command)
+
+    def _save(self, auto: bool) -> None:
+        st = self.status
+        if not st.recording or self.buffer is None or len(self.buffer) == 0:
+            st.message = "nothing to save: press B to start an episode"
+            return
+        st.recording = False
+        if not st.success and not self.keep_failures:
+            st.message = f"episode {st.episode} failed the task's check: dropped (use --keep-failures to keep)"
+            if self.log:
+                self.log.log_event(time.time(), "discard", st.episode, st.seed)
+            self.buffer = None
+            return
+        frames = self.buffer.arrays()
+        idx = self.writer.add_episode(frames, seed=st.seed, success=st.success, source=self.source,
+                                      start_time=self.buffer.start_time,
+                                      duration=len(self.buffer) / self.task.config.control_hz)
+        if self.log:
+            self.log.log_event(time.time(), "save", idx, st.seed, st.success)
+        st.saved += 1
+        st.episode = self.writer.n_episodes
+        st.message = f"saved episode {idx} ({len(frames['action'])} steps, {'success' if st.success else 'failed'})"
+        self.buffer = None
+        self.out(st.message)
+        if self.max_episodes is not None and st.saved >= self.max_episodes:
+            st.quit = True
+        else:
+            self._reset_scene(st.seed + 1)
+
+    # ---- input -------------------------------------------------------------------------------------------------
+    def key(self, name: str, nudge: bool = False) -> None:
+        """A key press from any input. A motion key's first press moves one step, its auto-repeats hold it;
+        ``nudge`` (an on-screen button) always moves one step."""
+        if name in MOTION_KEYS:
+            with self._lock:
+                if nudge or self.held.press(name):
+                    self.target.nudge(name)
+        elif name in COMMAND_KEYS:
+            self.events.put(("command", COMMAND_KEYS[name]))
+        elif name == "q" and not nudge:
+            self.events.put(("command", "quit"))
+
+    # ---- the loop -----------------------------------------------------------------------------------------------
+    def tick(self) -> None:
+        """One control period of work (without the sleep)."""
+        if self.terminal is not None:
+            for k in self.terminal.poll():
+                self.key(k)
+        while True:
+            try:
+                kind, name = self.events.get_nowait()
+            except queue.Empty:
+                break
+            self.handle(name)
+        if self.status.quit:
+            return
+        dt = 1.0 / self.task.config.control_hz
+        with self._lock:
+            self.target.integrate(self.held.held(), dt)
+            action = self.task.pose_action(self.target.position, self.target.rotation, self.target.tool)
+        if self.status.recording:
+            t = time.time()
+            self.buffer.add(self.obs, action, t)
+            if self.log:
+                log_step(self.log, self.task, self.obs, action, t)
+        self.obs, _, _, _, info = self.task.step(action)
+        if self.status.recording:
+            self.status.length = len(self.buffer)
+            if info["success"]:
+                self.status.success = True
+                self._save(auto=True)
+            elif self.task.steps >= self.task.max_steps * 3:
+                self.status.message = "episode is long: save (Enter) or discard (X)"
+        self._refresh()
+
+    def run(self) -> Status:
+        period = 1.0 / self.task.config.control_hz
+        nxt = time.perf_counter()
+        try:
+            while not self.status.quit:
+                t0 = time.perf_counter()
+                self.tick()
+                self.tick_times.append(time.perf_counter() - t0)
+                nxt += period
+                delay = nxt - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                else:
+                    nxt = time.perf_counter()
+        finally:
+            if self.server is not None:
+                self.server.stop()
+        return self.status
+
+    # ---- browser ---------------------------------------------------------------------------------------------
+    def _start_browser(self, host: str, port: int) -> None:
+        import viser
+
+        from collect.scene3d import (
+            CloudView,
+            MujocoView,
+            add_camera_frustum,
+            add_crop_box,
+            depth_to_rgb,
+            frame_workcell,
+        )
+
+        self._depth_to_rgb = depth_to_rgb
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server = server
+        self.url = f"http://{host}:{server.get_port()}"
+        frame_workcell(server)
+        self.view = MujocoView(server, self.task.model, root="/scene")
+        self.cloud = CloudView(server, "/policy_cloud", z_range=(self.task.crop.low[2], self.task.crop.high[2]))
+        add_crop_box(server, self.task.crop.low, self.task.crop.high)
+        meta = self.task.metadata()["camera"]
+        if "intrinsics" in meta:
+            add_camera_frustum(server, meta["intrinsics"], meta["extrinsics"], meta["width"], meta["height"])
+        gui = server.gui
+        self.status_md = gui.add_markdown("")
+        self.success_md = gui.add_markdown("")
+        with gui.add_folder("Episode"):
+            for label, cmd in (("Start (B)", "start"), ("Save (Enter)", "save"), ("Discard (X)", "discard"),
+                               ("Re-record last (Z)", "rerecord"), ("Reset scene (P)", "reset"), ("Quit", "quit")):
+                b = gui.add_button(label)
+                b.on_click(lambda _e, c=cmd: self.events.put(("command", c)))
+        with gui.add_folder("Gripper / hand"):
+            gui.add_button("Toggle (space)").on_click(lambda _e: self.events.put(("command", "toggle_tool")))
+        with gui.add_folder("Move (hold keys or click)"):
+            for key, label in (("i", "+x (I)"), ("k", "-x (K)"), ("j", "+y (J)"), ("l", "-y (L)"),
+                               ("u", "up (U)"), ("o", "down (O)")):
+                gui.add_button(label).on_click(lambda _e, k=key: self.key(k, nudge=True))
+        self.depth_img = gui.add_image(np.zeros((self.task.config.camera.height, self.task.config.camera.width, 3),
+                                                np.uint8), label="depth", format="png")
+        gui.add_markdown("**Keys** (browser and terminal)\n\n" + "\n".join(f"- `{k}` {v}" for k, v in KEY_HELP))
+        for hotkey, name in BROWSER_HOTKEYS.items():
+            cmd = gui.add_command(f"key {name}", hotkey=hotkey)
+            cmd.on_trigger(lambda _e, n=name: self.key(n))
+        self._refresh()
+
+    def _refresh(self) -> None:
+        if self.server is None:
+            return
+        st = self.status
+        state = "RECORDING" if st.recording else "idle"
+        self.status_md.content = (f"**{self.task.name}** · {self.task.robot.name} · {state}  \n"
+                                  f"episode {st.episode} · length {st.length} · saved {st.saved} · seed {st.seed}  \n"
+                                  f"{st.message}")
+        self.success_md.content = "**task success: yes**" if st.success else "task success: not yet"
+        if "point_cloud" in self.obs:
+            self.cloud.update(self.obs["point_cloud"])
+        self.view.update(self.task.data)
+        if "depth" in self.obs:
+            self.depth_img.image = self._depth_to_rgb(self.obs["depth"])

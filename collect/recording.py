@@ -1,0 +1,105 @@
+"""From task steps to dataset episodes: the per-episode frame buffer, dataset metadata, and the MCAP step log.
+
+One control step becomes one frame: the observation the policy saw before acting (point cloud, depth, optional RGB,
+``agent_pos`` as ``state``, full joint state) and the action commanded at that observation, with its timestamp.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from collect.tasks.base import Task
+from dataset.mcap_log import McapLogger
+
+
+class EpisodeBuffer:
+    """Frames of the episode being recorded, kept in memory until it is saved or discarded."""
+
+    def __init__(self) -> None:
+        self.frames: dict[str, list[np.ndarray]] = {}
+        self.start_time = time.time()
+        self.t0: float | None = None
+
+    def __len__(self) -> int:
+        return len(self.frames.get("action", []))
+
+    def add(self, obs: dict[str, np.ndarray], action: np.ndarray, t: float) -> None:
+        if self.t0 is None:
+            self.t0 = t
+        row = {
+            "state": obs["agent_pos"],
+            "action": np.asarray(action, dtype=np.float32),
+            "joint_pos": obs["joint_pos"],
+            "joint_vel": obs["joint_vel"],
+            "timestamp": np.float64(t - self.t0),
+        }
+        for key in ("point_cloud", "depth"):
+            if key in obs:
+                row[key] = obs[key]
+        if "rgb" in obs:
+            row["img"] = obs["rgb"]
+        for k, v in row.items():
+            self.frames.setdefault(k, []).append(np.asarray(v).copy())
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.stack(v) for k, v in self.frames.items()}
+
+
+def dataset_metadata(task: Task) -> dict[str, Any]:
+    """The dataset attributes for recordings of ``task`` (what a trainer and the viewer read back)."""
+    meta = task.metadata()
+    meta["source_format"] = "dp3-toolkit"
+    meta["observation_keys"] = ["point_cloud", "depth", "state"] + (["img"] if task.config.camera.rgb else [])
+    meta["state_key_is"] = "agent_pos"
+    return meta
+
+
+def mcap_path_for(dataset: str | Path) -> Path:
+    """The session log beside a dataset: ``data/lift.zarr`` → ``data/lift.<date-time>.mcap``."""
+    p = Path(dataset)
+    stem = p.name[:-5] if p.name.endswith(".zarr") else p.name
+    return p.with_name(f"{stem}.{time.strftime('%Y%m%d-%H%M%S')}.mcap")
+
+
+def log_step(log: McapLogger, task: Task, obs: dict[str, np.ndarray], action: np.ndarray, t: float) -> None:
+    """One control step on the MCAP log: images, cloud, joint state, agent_pos and the action."""
+    names = [*task.robot.roles.arm_joints, *task.robot.roles.tool_joints]
+    if "depth" in obs:
+        log.log_depth(t, obs["depth"])
+    if "rgb" in obs:
+        log.log_rgb(t, obs["rgb"])
+    if "point_cloud" in obs:
+        log.log_point_cloud(t, obs["point_cloud"])
+    log.log_joint_state(t, names, obs["joint_pos"], obs["joint_vel"])
+    log.log_vector("/robot/state", t, task.action_names, obs["agent_pos"])
+    log.log_vector("/robot/action", t, task.action_names, action)
+    pos, rot = task.tcp_pose()
+    tcp = np.eye(4)
+    tcp[:3, :3], tcp[:3, 3] = rot, pos
+    log.log_transform(t, "world", "tcp", tcp)
+
+
+def log_episode(log: McapLogger, task: Task, frames: dict[str, np.ndarray], episode: int, seed: int,
+                success: bool, t0: float) -> float:
+    """Log a finished episode's frames (used when episodes are produced by worker processes)."""
+    names = [*task.robot.roles.arm_joints, *task.robot.roles.tool_joints]
+    log.log_event(t0, "start", episode, seed)
+    n = len(frames["action"])
+    for i in range(n):
+        t = t0 + float(frames["timestamp"][i])
+        if "depth" in frames:
+            log.log_depth(t, frames["depth"][i])
+        if "img" in frames:
+            log.log_rgb(t, frames["img"][i])
+        if "point_cloud" in frames:
+            log.log_point_cloud(t, frames["point_cloud"][i])
+        log.log_joint_state(t, names, frames["joint_pos"][i], frames["joint_vel"][i])
+        log.log_vector("/robot/state", t, task.action_names, frames["state"][i])
+        log.log_vector("/robot/action", t, task.action_names, frames["action"][i])
+    t_end = t0 + (float(frames["timestamp"][-1]) if n else 0.0) + 1.0 / task.config.control_hz
+    log.log_event(t_end, "save", episode, seed, success)
+    return t_end

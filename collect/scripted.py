@@ -1,0 +1,140 @@
+"""Headless collection from a task's scripted expert, optionally in parallel worker processes.
+
+Episode k uses seed ``seed + k``. Workers run episodes; the parent process is the only writer and appends results
+in seed order, so the dataset is the same whatever the number of workers. Failed episodes are skipped (and more
+seeds tried) unless failures are kept.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from collect.recording import EpisodeBuffer
+from collect.tasks import make_task
+from collect.tasks.base import TaskConfig
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    frames: dict[str, np.ndarray]
+    success: bool
+    start_time: float
+    duration: float
+
+
+def run_expert_episode(task, seed: int) -> EpisodeResult:
+    """One expert episode on ``task``, recorded frame by frame."""
+    obs, info = task.reset(seed=seed)
+    expert = task.make_expert()
+    expert.reset()
+    buf = EpisodeBuffer()
+    dt = 1.0 / task.config.control_hz
+    success = False
+    while True:
+        action = expert.act()
+        buf.add(obs, action, task.steps * dt)
+        obs, _, terminated, truncated, info = task.step(action)
+        success = bool(info["success"])
+        if terminated or truncated or expert.done:
+            break
+    return EpisodeResult(seed, buf.arrays(), success, buf.start_time, len(buf) * dt)
+
+
+def _worker(task_name: str, robot: str, config: TaskConfig, seeds: mp.Queue, results: mp.Queue) -> None:
+    from collect._gl import choose_gl_backend
+
+    choose_gl_backend()
+    task = make_task(task_name, robot, config)
+    while True:
+        seed = seeds.get()
+        if seed is None:
+            break
+        try:
+            results.put(run_expert_episode(task, seed))
+        except Exception as exc:  # report, do not hang the parent
+            results.put(("error", seed, f"{type(exc).__name__}: {exc}"))
+    task.close()
+
+
+def scripted_episodes(
+    task_name: str,
+    robot: str,
+    config: TaskConfig,
+    *,
+    first_seed: int,
+    episodes: int,
+    workers: int = 1,
+    keep_failures: bool = False,
+    max_attempts: int | None = None,
+    on_attempt: Callable[[EpisodeResult], None] | None = None,
+):
+    """Yield `EpisodeResult`s to keep, in seed order, until ``episodes`` are kept (or attempts run out)."""
+    max_attempts = max_attempts or max(episodes * 3, episodes + 10)
+    kept = 0
+    if workers <= 1:
+        task = make_task(task_name, robot, config)
+        try:
+            for k in range(max_attempts):
+                r = run_expert_episode(task, first_seed + k)
+                if on_attempt:
+                    on_attempt(r)
+                if r.success or keep_failures:
+                    kept += 1
+                    yield r
+                    if kept >= episodes:
+                        return
+        finally:
+            task.close()
+        return
+    ctx = mp.get_context("spawn")
+    seeds: mp.Queue = ctx.Queue()
+    results: mp.Queue = ctx.Queue()
+    procs = [ctx.Process(target=_worker, args=(task_name, robot, config, seeds, results), daemon=True)
+             for _ in range(workers)]
+    for p in procs:
+        p.start()
+    issued = 0
+    pending: dict[int, Any] = {}
+    next_seed = first_seed
+    try:
+        while issued < min(max_attempts, episodes + workers):
+            seeds.put(first_seed + issued)
+            issued += 1
+        while kept < episodes and next_seed < first_seed + max_attempts:
+            while next_seed not in pending:
+                try:
+                    r = results.get(timeout=1.0)
+                except queue.Empty:
+                    if not any(p.is_alive() for p in procs):
+                        raise RuntimeError("all collection workers died") from None
+                    continue
+                if isinstance(r, tuple):
+                    raise RuntimeError(f"worker failed on seed {r[1]}: {r[2]}")
+                pending[r.seed] = r
+            r = pending.pop(next_seed)
+            next_seed += 1
+            if on_attempt:
+                on_attempt(r)
+            if r.success or keep_failures:
+                kept += 1
+                yield r
+            # keep the workers busy: one more seed for each result consumed
+            if issued < first_seed + max_attempts - first_seed and kept + len(pending) < episodes + workers:
+                seeds.put(first_seed + issued)
+                issued += 1
+    finally:
+        for _ in procs:
+            seeds.put(None)
+        deadline = time.time() + 5
+        for p in procs:
+            p.join(timeout=max(0.1, deadline - time.time()))
+            if p.is_alive():
+                p.terminate()

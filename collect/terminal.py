@@ -1,0 +1,79 @@
+"""`TerminalKeys`: raw key reading from a terminal (works headless and over SSH; no display, no X).
+
+Puts the terminal in cbreak mode without echo, reads whatever bytes are waiting (``select`` with no wait) and
+decodes them into key names: letters and digits, ``space``, ``enter``, ``esc``, ``ctrl-c``, the arrows (both
+``ESC [ A`` and ``ESC O A`` forms). Restores the terminal on exit, also after an exception.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import sys
+import termios
+import tty
+
+_ARROWS = {"A": "up", "B": "down", "C": "right", "D": "left"}
+
+
+def decode(data: bytes) -> list[str]:
+    """Key names in a chunk of terminal input."""
+    keys: list[str] = []
+    i = 0
+    while i < len(data):
+        b = data[i]
+        if b == 0x1B:
+            if i + 2 < len(data) and data[i + 1] in (0x5B, 0x4F) and chr(data[i + 2]) in _ARROWS:
+                keys.append(_ARROWS[chr(data[i + 2])])
+                i += 3
+                continue
+            keys.append("esc")
+        elif b in (0x0D, 0x0A):
+            keys.append("enter")
+        elif b == 0x20:
+            keys.append("space")
+        elif b == 0x03:
+            keys.append("ctrl-c")
+        elif 0x21 <= b < 0x7F:
+            keys.append(chr(b).lower())
+        i += 1
+    return keys
+
+
+class TerminalKeys:
+    """Non-blocking key reader for the controlling terminal (``stdin`` must be a TTY)."""
+
+    def __init__(self, stream=None) -> None:
+        self.stream = stream or sys.stdin
+        self.fd = self.stream.fileno()
+        self._saved = None
+
+    @staticmethod
+    def available(stream=None) -> bool:
+        s = stream or sys.stdin
+        try:
+            return os.isatty(s.fileno())
+        except (AttributeError, OSError, ValueError):
+            return False
+
+    def __enter__(self) -> TerminalKeys:
+        self._saved = termios.tcgetattr(self.fd)
+        tty.setcbreak(self.fd)
+        attrs = termios.tcgetattr(self.fd)
+        attrs[3] &= ~(termios.ECHO | termios.ISIG)  # no echo; ^C arrives as a key, handled as quit
+        termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._saved is not None:
+            termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
+            self._saved = None
+
+    def poll(self) -> list[str]:
+        data = b""
+        while select.select([self.fd], [], [], 0)[0]:
+            chunk = os.read(self.fd, 1024)
+            if not chunk:
+                break
+            data += chunk
+        return decode(data)

@@ -1,0 +1,240 @@
+"""dp3-collect end to end: scripted source (serial and parallel), resume and its refusals, kill -9, terminal keys
+through a pseudo-terminal, browser hotkeys through headless Chromium, and bad input."""
+
+from __future__ import annotations
+
+import os
+import pty
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from collect.teleop import HeldKeys
+from collect.terminal import decode
+from dataset.mcap_import import read_dp3_log
+from dataset.store import open_dataset
+from dataset.tools import validate
+
+BIN = Path(sys.executable).parent
+COLLECT = str(BIN / "dp3-collect")
+
+
+def run(*args, timeout=300):
+    return subprocess.run([COLLECT, *args], capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+
+
+def test_scripted_collection_end_to_end(tmp_path):
+    out = tmp_path / "lift.zarr"
+    r = run("--robot", "gripper", "--source", "scripted", "--episodes", "3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "saved 3 episodes" in r.stdout
+    assert validate(out) == []
+    ds = open_dataset(out)
+    assert ds.n_episodes == 3 and all(e.success and e.source == "scripted" for e in ds.episodes())
+    assert [e.seed for e in ds.episodes()] == [0, 1, 2]
+    assert ds.attrs["robot"] == "gripper" and ds.attrs["task"] == "lift" and ds.attrs["num_points"] == 1024
+    assert ds.data["point_cloud"].shape[1:] == (1024, 3) and ds.data["depth"].shape[1:] == (84, 84)
+    assert ds.data["state"].shape[1] == 7 and len(ds.attrs["action_names"]) == 7
+    assert np.array(ds.attrs["camera"]["intrinsics"]).shape == (3, 3) and "mujoco" in ds.attrs["software"]
+    np.testing.assert_allclose(ds.episode(0)["timestamp"][:3], [0.0, 0.1, 0.2])
+    # the raw session log beside the dataset holds the same frames
+    (log,) = tmp_path.glob("lift.*.mcap")
+    meta, episodes = read_dp3_log(log)
+    assert len(episodes) == 3 and meta["task"] == "lift"
+    np.testing.assert_array_equal(episodes[1]["frames"]["action"], ds.episode(1)["action"])
+    # resume: appends, seeds continue
+    r = run("--robot", "gripper", "--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap")
+    assert r.returncode == 0, r.stderr
+    ds = open_dataset(out)
+    assert ds.n_episodes == 4 and ds.episode_info(3).seed == 3
+
+
+def test_parallel_workers_write_the_same_dataset(tmp_path):
+    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
+    assert run("--source", "scripted", "--episodes", "3", "--out", str(a), "--no-mcap").returncode == 0
+    r = run("--source", "scripted", "--episodes", "3", "--workers", "2", "--out", str(b), "--no-mcap")
+    assert r.returncode == 0, r.stderr
+    da, db = open_dataset(a), open_dataset(b)
+    for k in da.keys:
+        if k != "timestamp":
+            np.testing.assert_array_equal(da.load([k])[k], db.load([k])[k])
+
+
+def test_resume_with_another_robot_or_task_is_refused(tmp_path):
+    out = tmp_path / "lift.zarr"
+    assert run("--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap").returncode == 0
+    before = open_dataset(out).load()
+    r = run("--robot", "allegro", "--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap")
+    assert r.returncode == 1
+    assert "its robot is 'gripper' but the new data's is 'allegro'" in r.stderr and "Traceback" not in r.stderr
+    r = run("--task", "pour", "--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap")
+    assert r.returncode == 1 and "its task is 'lift' but the new data's is 'pour'" in r.stderr
+    after = open_dataset(out)
+    assert after.n_episodes == 1
+    for k, v in after.load().items():
+        np.testing.assert_array_equal(v, before[k])
+
+
+def test_kill_9_during_collection_then_resume(tmp_path):
+    out = tmp_path / "pour.zarr"
+    proc = subprocess.Popen([COLLECT, "--task", "pour", "--source", "scripted", "--episodes", "50", "--out",
+                             str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    n = 0
+    while time.time() < deadline and n < 2:
+        time.sleep(0.5)
+        if (out / "meta" / "episode_ends" / ".zarray").exists():
+            try:
+                n = open_dataset(out).n_episodes
+            except Exception:
+                n = 0
+    time.sleep(0.7)  # into the next episode
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    ds = open_dataset(out)
+    saved = ds.n_episodes
+    assert saved >= 2
+    assert all("corrupt" not in p and "NaN" not in p for p in validate(out))
+    r = run("--task", "pour", "--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap")
+    assert r.returncode == 0, r.stderr
+    ds = open_dataset(out)
+    assert ds.n_episodes == saved + 1 and validate(out) == []
+    assert ds.episode_info(saved).seed == saved  # seeds continue after the last saved episode
+
+
+def test_allegro_scripted_drill(tmp_path):
+    out = tmp_path / "drill.zarr"
+    r = run("--robot", "allegro", "--task", "drill", "--source", "scripted", "--episodes", "1", "--out", str(out),
+            "--no-mcap", "--num-points", "512")
+    assert r.returncode == 0, r.stderr
+    ds = open_dataset(out)
+    assert ds.data["state"].shape[1] == 22 and ds.data["point_cloud"].shape[1] == 512
+
+
+def test_bad_input_gives_one_clear_error(tmp_path):
+    cases = [
+        (["--robot", "ur5"], "unknown robot 'ur5'"),
+        (["--task", "stack"], "unknown task 'stack'"),
+        (["--robot", "gripper", "--task", "drill"], "task 'drill' is for robot allegro, not 'gripper'"),
+        (["--source", "scripted", "--episodes", "0"], "--episodes must be positive"),
+        (["--source", "scripted", "--num-points", "0"], "positive integer"),
+        (["--source", "scripted", "--width", "0"], "camera width must be a positive integer"),
+    ]
+    for args, msg in cases:
+        r = run(*args, "--out", str(tmp_path / "x.zarr"))
+        assert r.returncode == 1, (args, r.stderr)
+        assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    r = run("--robot", "allegro", "--out", str(tmp_path / "y.zarr"))
+    assert r.returncode == 2 and "hand-tracking source is not available yet" in r.stderr
+    (tmp_path / "notzarr").mkdir()
+    (tmp_path / "notzarr" / "file.txt").write_text("hello")
+    r = run("--source", "scripted", "--episodes", "1", "--out", str(tmp_path / "notzarr"))
+    assert r.returncode == 1 and "not a zarr dataset" in r.stderr
+    assert (tmp_path / "notzarr" / "file.txt").read_text() == "hello"
+
+
+def test_terminal_key_decoding_and_hold_semantics():
+    assert decode(b"i\x1b[A\x1bOBj \r\x03\x1bq") == ["i", "up", "down", "j", "space", "enter", "ctrl-c", "esc", "q"]
+    h = HeldKeys()
+    assert h.press("i", now=0.0) is True  # first press: one step
+    assert h.held(now=0.01) == set()
+    assert h.press("i", now=0.5) is False  # auto-repeat after the OS delay
+    assert h.held(now=0.55) == {"i"}
+    assert h.press("i", now=0.53) is False
+    assert h.held(now=0.6) == {"i"}
+    assert h.held(now=0.8) == set()  # released: stops within 0.15 s
+
+
+def _pty_session(args, script, settle=8.0):
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([COLLECT, *args], stdin=slave, stdout=slave, stderr=slave, close_fds=True)
+    os.close(slave)
+    out = b""
+
+    def pump(seconds):
+        nonlocal out
+        end = time.time() + seconds
+        while time.time() < end:
+            if select.select([master], [], [], 0.02)[0]:
+                try:
+                    out += os.read(master, 65536)
+                except OSError:
+                    return
+    pump(settle)
+    for item in script:
+        if isinstance(item, float):
+            pump(item)
+        else:
+            os.write(master, item)
+    pump(1.0)
+    rc = proc.wait(timeout=30)
+    pump(0.2)
+    os.close(master)
+    return rc, out.decode(errors="replace")
+
+
+def test_keyboard_teleop_through_a_pseudo_terminal(tmp_path):
+    out = tmp_path / "teleop.zarr"
+    hold_i = [b"i", 0.04] * 25  # holding I: the terminal repeats it
+    script = [b"b", 0.3, *hold_i, 0.5, b"u", 0.3, b"\r", 1.0, b"b", 0.3, b"x", 0.3, b"\x1b"]
+    rc, text = _pty_session(["--no-browser", "--keep-failures", "--out", str(out), "--no-mcap"], script)
+    assert rc == 0, text
+    assert "saved episode 0" in text and "saved 1 episodes" in text
+    ds = open_dataset(out)
+    assert ds.n_episodes == 1 and ds.episode_info(0).source == "keyboard" and not ds.episode_info(0).success
+    state = ds.episode(0)["state"]
+    dx = state[-1, 0] - state[0, 0]
+    assert 0.06 < dx < 0.2  # ~1 s of holding at 0.1 m/s
+    assert abs(state[-1, 1] - state[0, 1]) < 0.01
+    assert state[-1, 2] - state[0, 2] > 0.005  # the single U tap moved up one step
+
+
+def test_failed_teleop_episode_is_dropped_without_keep_failures(tmp_path):
+    out = tmp_path / "drop.zarr"
+    rc, text = _pty_session(["--no-browser", "--out", str(out), "--no-mcap"],
+                            [b"b", 0.5, b"\r", 0.5, b"q"])
+    assert rc == 0, text
+    assert "failed the task's check: dropped" in text
+    assert open_dataset(out).n_episodes == 0
+
+
+@pytest.mark.skipif(not __import__("cdp").CHROMIUM, reason="chromium is not installed")
+def test_browser_hotkeys_and_buttons_through_headless_chromium(tmp_path):
+    from cdp import Browser
+
+    out = tmp_path / "browser.zarr"
+    proc = subprocess.Popen([COLLECT, "--keep-failures", "--out", str(out), "--no-mcap", "--port", "8231",
+                             "--episodes", "1"], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    url = None
+    for line in proc.stdout:
+        if "browser view:" in line:
+            url = line.split()[-1]
+            break
+    assert url
+    browser = Browser()
+    try:
+        browser.open(url, wait=10)
+        shot = browser.screenshot()
+        assert shot.std() > 5  # the page rendered something
+        browser.key("B")
+        time.sleep(0.5)
+        for _ in range(12):
+            browser.key("J")  # +y, repeated like a held key
+            time.sleep(0.05)
+        time.sleep(0.8)
+        browser.key("enter")
+        stdout, _ = proc.communicate(timeout=30)
+    finally:
+        browser.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stdout
+    state = open_dataset(out).episode(0)["state"]
+    assert state[-1, 1] - state[0, 1] > 0.04
