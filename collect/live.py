@@ -92,6 +92,12 @@ class LiveCollector:
         self.status.success = False
 
     def handle(self, command: str) -> None:
+        before = self.status.message
+        self._handle(command)
+        if self.status.message != before:
+            self.out(self.status.message)
+
+    def _handle(self, command: str) -> None:
         st = self.status
         if command == "start":
             if not st.recording:
@@ -111,7 +117,7 @@ class LiveCollector:
                     self.log.log_event(time.time(), "discard", st.episode, st.seed)
         elif command == "rerecord":
             if st.recording:
-                self.handle("discard")
+                self._handle("discard")
             elif self.writer.n_episodes:
                 remaining = self.writer.pop_episode()
                 st.saved = max(0, st.saved - 1)
@@ -121,12 +127,12 @@ class LiveCollector:
                     self.log.log_event(time.time(), "discard", remaining, -1)
         elif command == "reset":
             if st.recording:
-                self.handle("discard")
+                self._handle("discard")
             self._reset_scene(st.seed + 1)
             st.message = f"new scene, seed {st.seed}"
         elif command == "quit":
             if st.recording:
-                self.handle("discard")
+                self._handle("discard")
             st.quit = True
         else:
             self.target.command(command)
@@ -142,6 +148,8 @@ class LiveCollector:
             if self.log:
                 self.log.log_event(time.time(), "discard", st.episode, st.seed)
             self.buffer = None
+            if auto:
+                self.out(st.message)
             return
         frames = self.buffer.arrays()
         idx = self.writer.add_episode(frames, seed=st.seed, success=st.success, source=self.source,
@@ -153,7 +161,8 @@ class LiveCollector:
         st.episode = self.writer.n_episodes
         st.message = f"saved episode {idx} ({len(frames['action'])} steps, {'success' if st.success else 'failed'})"
         self.buffer = None
-        self.out(st.message)
+        if auto:
+            self.out(st.message)
         if self.max_episodes is not None and st.saved >= self.max_episodes:
             st.quit = True
         else:
