@@ -1,1 +1,1 @@
-"""``dp3-view``: a viser web app to browse a dataset's episodes. Not implemented yet (issue #7)."""
+"""``dp3-view``: a viser web app that browses every episode of a DP3 dataset (uses ``collect``'s scene components)."""

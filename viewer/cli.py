@@ -1,10 +1,72 @@
-"""Console entry point ``dp3-view``; it says so until the viewer lands (issue #7)."""
+"""``dp3-view DATASET [--port 8080] [--host 127.0.0.1]``: serve the dataset viewer until stopped (Ctrl-C)."""
 
 from __future__ import annotations
 
+import argparse
+import socket
 import sys
+import threading
+
+from collect._gl import choose_gl_backend
+
+choose_gl_backend()
+
+from dataset.errors import DatasetError  # noqa: E402
+from dataset.store import open_dataset  # noqa: E402
+
+
+class ViewerError(Exception):
+    pass
+
+
+def check_port(host: str, port: int) -> None:
+    """Refuse a busy port up front (viser would silently move to the next one)."""
+    if not 0 < port < 65536:
+        raise ViewerError(f"--port must be in 1-65535, got {port}")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise ViewerError(f"port {port} on {host} is in use ({exc.strerror}); choose another with --port") from exc
+
+
+def serve(path: str, host: str = "127.0.0.1", port: int = 8080, storage_options: dict | None = None):
+    """Open the dataset and start the viewer; returns (server, viewer, url). The caller keeps it running."""
+    import viser
+
+    from viewer.app import DatasetViewer
+
+    ds = open_dataset(path, storage_options)
+    if ds.n_episodes == 0:
+        raise ViewerError(f"{path}: the dataset has no episodes to show; record some with dp3-collect first")
+    check_port(host, port)
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    viewer = DatasetViewer(ds, server)
+    threading.Thread(target=viewer.play_loop, daemon=True).start()
+    return server, viewer, f"http://{host}:{server.get_port()}"
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("dp3-view: not implemented yet - the dataset viewer lands with issue #7.", file=sys.stderr)
-    return 2
+    ap = argparse.ArgumentParser(prog="dp3-view", description=__doc__)
+    ap.add_argument("dataset")
+    ap.add_argument("--port", type=int, default=8080)
+    ap.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0 to share on the network)")
+    args = ap.parse_args(argv)
+    try:
+        server, viewer, url = serve(args.dataset, args.host, args.port)
+    except (DatasetError, ViewerError) as exc:
+        print(f"dp3-view: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"dp3-view: {args.dataset} ({viewer.ds.n_episodes} episodes) at {url}  (Ctrl-C to stop)", flush=True)
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""dp3-view: the real server on a real recorded dataset (server-side scene and GUI state, hotkeys), a headless
+Chromium screenshot with pixel checks, official-layout datasets, and bad input."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_store import _official_store
+
+from dataset.store import DatasetWriter
+from viewer.cli import ViewerError, serve
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("view") / "lift.zarr"
+    r = subprocess.run([str(BIN / "dp3-collect"), "--source", "scripted", "--episodes", "2", "--out", str(out),
+                        "--no-mcap", "--rgb"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _nodes(server):
+    return set(server.scene._handle_from_node_name)
+
+
+def test_server_side_scene_and_navigation(recorded):
+    server, viewer, url = serve(str(recorded), port=_port())
+    try:
+        nodes = _nodes(server)
+        assert {"/cloud", "/crop_box", "/camera"} <= nodes
+        assert any(n.startswith("/robot/body") for n in nodes)  # the robot, drawn from its MuJoCo model
+        assert viewer.ds.n_episodes == 2 and len(viewer.labels) == 2
+        assert viewer.labels[0].startswith("0 · ") and "ok" in viewer.labels[0]
+        n0 = viewer.cloud.count
+        assert n0 > 20 and viewer.cloud.handle.points.shape == (n0, 3)
+        pts = viewer.ds.episode(0)["point_cloud"][0]
+        assert n0 == int((np.abs(pts).sum(1) > 0).sum())  # padding is not drawn
+        # slider moves the frame, and the robot follows the recorded joints
+        hand_before = np.array(viewer.robot_view.frames[max(viewer.robot_view.frames)].position)
+        viewer.frame_slider.value = 20
+        viewer.show_frame(int(viewer.frame_slider.value))
+        assert viewer.frame_index == 20 and "frame 21/" in viewer.info_md.content
+        hand_after = np.array(viewer.robot_view.frames[max(viewer.robot_view.frames)].position)
+        assert np.linalg.norm(hand_after - hand_before) > 0.02
+        viewer.step_frame(1)
+        assert viewer.frame_index == 21 and viewer.frame_slider.value == 21
+        viewer.step_episode(1)
+        assert viewer.episode_index == 1 and viewer.frame_index == 0 and viewer.episode_dd.value == viewer.labels[1]
+        handle, names = viewer.plots["action"]
+        assert len(names) == 7 and len(handle.data) == 1 + 7 + 1 and len(handle.data[0]) == viewer.length
+        viewer.toggle_play()
+        time.sleep(0.5)
+        assert viewer.frame_index > 0  # playback advances
+        viewer.toggle_play()
+        assert viewer.depth_img.image.shape == (84, 84, 3) and viewer.rgb_img.image.shape == (84, 84, 3)
+    finally:
+        viewer.stop()
+        server.stop()
+
+
+@pytest.mark.skipif(not __import__("cdp").CHROMIUM, reason="chromium is not installed")
+def test_page_renders_cloud_and_panel_in_headless_chromium(recorded, tmp_path):
+    from cdp import Browser
+
+    server, viewer, url = serve(str(recorded), port=_port())
+    browser = Browser()
+    try:
+        viewer.point_size.value = 0.02
+        viewer.show_robot.value = False
+        viewer._set_visibility()
+        browser.open(url, wait=10)
+        for _ in range(3):
+            browser.key("N")
+            time.sleep(0.3)
+        time.sleep(1.0)
+        assert viewer.frame_index == 3  # browser hotkeys reached the server
+        browser.key("K")
+        time.sleep(1.0)
+        assert viewer.episode_index == 1
+        shot = browser.screenshot()
+        from PIL import Image
+
+        Image.fromarray(shot).save(tmp_path / "viewer.png")
+        h, w, _ = shot.shape
+        canvas, panel = shot[:, : int(w * 0.7)], shot[:, int(w * 0.75):]
+        # the cloud: height-coloured points (dark purple to yellow) drawn on the WebGL canvas
+        r, g, b = (canvas[..., i].astype(int) for i in range(3))
+        purple = (b > r + 20) & (b > g + 20) & (r > 40)
+        assert purple.sum() > 30, purple.sum()
+        # the GUI panel is populated: plenty of non-white pixels (text, slider, plots, depth image)
+        assert (panel.min(axis=2) < 200).mean() > 0.05
+    finally:
+        browser.close()
+        viewer.stop()
+        server.stop()
+
+
+def test_official_layout_dataset_opens_with_defaults(tmp_path):
+    path = tmp_path / "realdex.zarr"
+    _official_store(path, with_img=True)
+    server, viewer, url = serve(str(path), port=_port())
+    try:
+        assert viewer.robot_view is None and viewer.crop_box is None and viewer.frustum is None
+        assert viewer.cloud.count == 1024 and "rgb" in viewer.color.options
+        viewer.color.value = "rgb"
+        viewer._set_color()
+        assert viewer.cloud.handle.colors.shape == (1024, 3)
+        assert len(viewer.plots["state"][1]) == 22
+    finally:
+        viewer.stop()
+        server.stop()
+
+
+def test_bad_input(tmp_path):
+    view = str(BIN / "dp3-view")
+    r = subprocess.run([view, str(tmp_path / "missing.zarr")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "no such file or directory" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "plain").mkdir()
+    r = subprocess.run([view, str(tmp_path / "plain")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "not a" in r.stderr
+    empty = tmp_path / "empty.zarr"
+    DatasetWriter.create(empty, {"robot": "gripper"})
+    r = subprocess.run([view, str(empty)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "has no episodes" in r.stderr
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(ViewerError, match=f"port {port} on 127.0.0.1 is in use"):
+            serve(str(_official(tmp_path)), port=port)
+
+
+def _official(tmp_path):
+    path = tmp_path / "o.zarr"
+    _official_store(path, with_img=False)
+    return path

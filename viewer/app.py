@@ -1,0 +1,238 @@
+"""`DatasetViewer`: a viser app that browses every episode of a DP3 dataset — ours or the official code's.
+
+Opening is lazy: only metadata and ``episode_ends`` are read, then the selected episode is loaded into memory in
+one read per key, so frame changes during playback cost no storage access. The scene shows the frame's cloud
+(coloured by height or stored RGB), the crop box and camera frustum from the metadata, and the robot posed by the
+recorded joint state when the dataset names a built-in robot; the panel shows the depth (and RGB) image and plots
+of state and action over the episode with a marker at the current frame.
+
+Hotkeys (chosen not to clash with the viewer's W/A/S/D/Q/E and arrow camera keys): N next frame, P previous
+frame, space play/pause, J / K previous / next episode.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import mujoco
+import numpy as np
+import viser
+import viser.uplot as uplot
+
+from collect.robots import get_robot, list_robots
+from collect.scene3d import (
+    CloudView,
+    MujocoView,
+    add_camera_frustum,
+    add_crop_box,
+    depth_to_rgb,
+    frame_workcell,
+)
+from dataset.store import Dataset
+
+SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
+_COLORS = ["#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#46f0f0", "#f032e6", "#bcf60c",
+           "#008080", "#9a6324", "#800000", "#808000", "#000075", "#808080"]
+
+
+class RobotPoser:
+    """Forward kinematics of a built-in robot from recorded joint positions (names from the dataset)."""
+
+    def __init__(self, robot_name: str, joint_names: list[str]) -> None:
+        self.robot = get_robot(robot_name)
+        self.model = self.robot.spec().compile()
+        self.data = mujoco.MjData(self.model)
+        self.qadr = []
+        for j in joint_names:
+            jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)
+            self.qadr.append(self.model.jnt_qposadr[jid] if jid >= 0 else -1)
+        self.qadr = np.array(self.qadr)
+
+    def pose(self, joint_pos: np.ndarray) -> mujoco.MjData:
+        ok = self.qadr >= 0
+        self.data.qpos[self.qadr[ok]] = np.asarray(joint_pos)[: len(self.qadr)][ok]
+        mujoco.mj_kinematics(self.model, self.data)
+        return self.data
+
+
+class DatasetViewer:
+    def __init__(self, dataset: Dataset, server: viser.ViserServer) -> None:
+        self.ds = dataset
+        self.server = server
+        self.attrs = dataset.attrs
+        self.episode_index = 0
+        self.frame_index = 0
+        self.playing = False
+        self.frames: dict[str, np.ndarray] = {}
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        frame_workcell(server)
+        server.scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1, position=(0.4, 0.0, 0.0))
+        crop = self.attrs.get("crop_box")
+        self.crop_box = add_crop_box(server, crop[0], crop[1]) if crop else None
+        cam = self.attrs.get("camera") or {}
+        self.frustum = None
+        if "intrinsics" in cam and "extrinsics" in cam:
+            self.frustum = add_camera_frustum(server, cam["intrinsics"], cam["extrinsics"], cam["width"],
+                                              cam["height"])
+        z = (crop[0][2], crop[1][2]) if crop else None
+        self.cloud = CloudView(server, "/cloud", point_size=0.006, z_range=z)
+        self.poser: RobotPoser | None = None
+        self.robot_view: MujocoView | None = None
+        robot = self.attrs.get("robot")
+        if robot in list_robots() and "joint_pos" in dataset.keys and self.attrs.get("joint_names"):
+            self.poser = RobotPoser(robot, list(self.attrs["joint_names"]))
+            self.robot_view = MujocoView(server, self.poser.model, root="/robot", opacity=0.6)
+        self._build_gui()
+        self.select_episode(0)
+
+    # ---- GUI ---------------------------------------------------------------------------------------------------
+    def _episode_label(self, i: int) -> str:
+        e = self.ds.episode_info(i)
+        ok = "ok" if e.success else "failed"
+        return f"{i} · {e.length} frames · {ok}"
+
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        name = self.attrs.get("task") or "dataset"
+        robot = self.attrs.get("robot") or "unknown robot"
+        gui.add_markdown(f"**{name}** · {robot} · {self.ds.n_episodes} episodes · {self.ds.n_frames} frames")
+        labels = [self._episode_label(i) for i in range(self.ds.n_episodes)]
+        self.labels = labels
+        self.episode_dd = gui.add_dropdown("Episode", labels, initial_value=labels[0])
+        self.episode_dd.on_update(lambda _e: self.select_episode(self.labels.index(self.episode_dd.value)))
+        self.frame_slider = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
+        self.frame_slider.on_update(lambda _e: self.show_frame(int(self.frame_slider.value)))
+        self.play_button = gui.add_button("Play / pause (space)")
+        self.play_button.on_click(lambda _e: self.toggle_play())
+        self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
+        self.info_md = gui.add_markdown("")
+        with gui.add_folder("Display"):
+            self.point_size = gui.add_slider("Point size", min=0.001, max=0.03, step=0.001, initial_value=0.006)
+            self.point_size.on_update(lambda _e: self._set_point_size())
+            has_rgb = "point_cloud" in self.ds.keys and self.ds.data["point_cloud"].shape[-1] >= 6
+            self.color = gui.add_dropdown("Colour", ("height", "rgb") if has_rgb else ("height",),
+                                          initial_value="height")
+            self.color.on_update(lambda _e: self._set_color())
+            self.show_robot = gui.add_checkbox("Robot", initial_value=True, disabled=self.robot_view is None)
+            self.show_robot.on_update(lambda _e: self._set_visibility())
+            self.show_crop = gui.add_checkbox("Crop box", initial_value=True, disabled=self.crop_box is None)
+            self.show_crop.on_update(lambda _e: self._set_visibility())
+        h, w = self._image_shape("depth")
+        self.depth_img = gui.add_image(np.zeros((h, w, 3), np.uint8), label="depth", format="png") \
+            if "depth" in self.ds.keys else None
+        h, w = self._image_shape("img")
+        self.rgb_img = gui.add_image(np.zeros((h, w, 3), np.uint8), label="rgb", format="png") \
+            if "img" in self.ds.keys else None
+        self.plots: dict[str, Any] = {}
+        for key in ("state", "action"):
+            if key in self.ds.keys:
+                names = self.attrs.get(f"{key}_names") or [f"{key}_{i}" for i in range(self.ds.data[key].shape[1])]
+                self.plots[key] = (gui.add_uplot(
+                    data=(np.zeros(2), *[np.zeros(2)] * (len(names) + 1)),
+                    series=(uplot.Series(label="frame"),
+                            *[uplot.Series(label=n, stroke=_COLORS[i % len(_COLORS)], width=1)
+                              for i, n in enumerate(names)],
+                            uplot.Series(label="now", stroke="red", width=0, points={"show": True, "size": 9})),
+                    title=key, aspect=1.6), names)
+        gui.add_markdown("**Keys**: `N` next frame · `P` previous frame · `space` play/pause · "
+                         "`J`/`K` previous/next episode")
+        for label, hotkey, fn in (("Next frame", "N", lambda: self.step_frame(1)),
+                                  ("Previous frame", "P", lambda: self.step_frame(-1)),
+                                  ("Play / pause", "space", self.toggle_play),
+                                  ("Previous episode", "J", lambda: self.step_episode(-1)),
+                                  ("Next episode", "K", lambda: self.step_episode(1))):
+            self.server.gui.add_command(label, hotkey=hotkey).on_trigger(lambda _e, f=fn: f())
+
+    def _image_shape(self, key: str) -> tuple[int, int]:
+        if key in self.ds.keys:
+            return tuple(self.ds.data[key].shape[1:3])
+        return (1, 1)
+
+    def _set_point_size(self) -> None:
+        self.cloud.point_size = float(self.point_size.value)
+        self.show_frame(self.frame_index)
+
+    def _set_color(self) -> None:
+        self.cloud.color_mode = self.color.value
+        self.show_frame(self.frame_index)
+
+    def _set_visibility(self) -> None:
+        if self.robot_view is not None:
+            for f in self.robot_view.frames.values():
+                f.visible = bool(self.show_robot.value)
+        if self.crop_box is not None:
+            self.crop_box.visible = bool(self.show_crop.value)
+
+    # ---- navigation --------------------------------------------------------------------------------------------
+    def select_episode(self, i: int) -> None:
+        with self._lock:
+            i = max(0, min(self.ds.n_episodes - 1, i))
+            self.episode_index = i
+            self.frames = self.ds.episode(i)
+            n = len(next(iter(self.frames.values())))
+            self.length = n
+            if self.episode_dd.value != self.labels[i]:
+                self.episode_dd.value = self.labels[i]
+            self.frame_slider.max = max(n - 1, 1)
+            self.frame_index = -1
+            self._plot_series = {}
+            for key, (_handle, _names) in self.plots.items():
+                self._plot_series[key] = [self.frames[key][:, d].astype(np.float64) for d in range(len(_names))]
+            self.show_frame(0)
+
+    def step_episode(self, d: int) -> None:
+        self.select_episode(self.episode_index + d)
+
+    def step_frame(self, d: int) -> None:
+        self.show_frame(max(0, min(self.length - 1, self.frame_index + d)))
+
+    def toggle_play(self) -> None:
+        self.playing = not self.playing
+
+    def show_frame(self, t: int) -> None:
+        with self._lock:
+            t = max(0, min(self.length - 1, int(t)))
+            self.frame_index = t
+            if int(self.frame_slider.value) != t:
+                self.frame_slider.value = t
+            f = {k: v[t] for k, v in self.frames.items()}
+            with self.server.atomic():
+                if "point_cloud" in f:
+                    self.cloud.update(f["point_cloud"])
+                if self.poser is not None and "joint_pos" in f:
+                    d = self.poser.pose(f["joint_pos"])
+                    self.robot_view.set_poses(d.xpos, d.xquat)
+                if self.depth_img is not None:
+                    self.depth_img.image = depth_to_rgb(f["depth"])
+                if self.rgb_img is not None:
+                    self.rgb_img.image = np.asarray(f["img"], np.uint8)
+                x = np.arange(self.length, dtype=np.float64)
+                for key, (handle, _names) in self.plots.items():
+                    series = self._plot_series[key]
+                    now = np.full(self.length, np.nan)
+                    now[t] = max(s[t] for s in series)
+                    handle.data = (x, *series, now)
+            e = self.ds.episode_info(self.episode_index)
+            ts = f.get("timestamp")
+            when = f" · t = {float(ts):.2f} s" if ts is not None else ""
+            self.info_md.content = (f"episode {e.index} · frame {t + 1}/{self.length}{when} · seed {e.seed} · "
+                                    f"{'success' if e.success else 'failed'} · {e.source or 'unknown source'} · "
+                                    f"{self.cloud.count} points")
+
+    def play_loop(self) -> None:
+        """Advance frames while playing, at the dataset's control rate times the chosen speed."""
+        hz = float(self.attrs.get("control_hz") or 10.0)
+        while not self._stop.is_set():
+            speed = float(self.speed.value.rstrip("x"))
+            time.sleep(1.0 / (hz * speed))
+            if self.playing:
+                if self.frame_index >= self.length - 1:
+                    self.show_frame(0)
+                else:
+                    self.step_frame(1)
+
+    def stop(self) -> None:
+        self._stop.set()
