@@ -1,0 +1,117 @@
+"""DP3 / Simple DP3 speed on this machine: inference (batch 1, H=4, 512 points, 10 DDIM steps) and one training
+step (batch 128), our optimized path against an eager fp32 baseline of our own model in the same run.
+
+Run: python bench/policy_speed.py [--variants simple_dp3 dp3] [--threads 2] [--repeats 20]
+The baseline is the same network with the short-sequence kernel trimming off, FiLM computed inside every UNet call
+and plain (per-parameter) AdamW/EMA loops — what the official implementation does. The optimized path trims kernels
+on length-1/2 sequences (exact), batches the FiLM projections of all 10 sampling steps into one call, and uses
+fused AdamW and foreach EMA updates. Outputs of the two paths are compared. Official figures on a 2-core CPU
+(`dp3-official.md` §11.3): Simple DP3 ≈ 49 ms per inference and ≈ 1.15 s per training step; DP3 ≈ 0.63 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+
+import numpy as np
+import torch
+
+from policy import model as model_module
+from policy.dp3 import DP3Policy, PolicyConfig
+from policy.train import EMA
+
+
+def build(variant: str) -> DP3Policy:
+    torch.manual_seed(0)
+    pol = DP3Policy(PolicyConfig(state_dim=9, action_dim=4, num_points=512, variant=variant))
+    rng = np.random.default_rng(0)
+    pol.normalizer.fit({"action": rng.normal(size=(100, 4)), "agent_pos": rng.normal(size=(100, 9)),
+                        "point_cloud": rng.uniform(-1, 1, (100, 3))})
+    return pol.eval()
+
+
+def time_it(fn, repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def baseline_predict(pol: DP3Policy, obs, noise):
+    """Eager reference: FiLM inside each UNet call, one scheduler step per timestep."""
+    with torch.no_grad():
+        cond = pol.encode(obs["point_cloud"], obs["agent_pos"])
+        x = noise.clone()
+        sched = pol.noise_scheduler
+        sched.set_timesteps(pol.config.num_inference_steps)
+        for t in sched.timesteps:
+            x0 = pol.model(x, torch.full((1,), int(t)), cond)
+            x = sched.step(x0, t, x).prev_sample
+        return pol.normalizer.unnormalize("action", x)
+
+
+def train_step_fn(pol: DP3Policy, batch, optimized: bool):
+    opt = torch.optim.AdamW(pol.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6,
+                            fused=optimized, foreach=False if not optimized else None)
+    ema = EMA(pol, foreach=optimized)
+    pol.train()
+
+    def step():
+        loss = pol.compute_loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        ema.update(pol)
+
+    return step
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", nargs="*", default=["simple_dp3", "dp3"])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--train-repeats", type=int, default=3)
+    ap.add_argument("--skip-train", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    official = {"simple_dp3": (0.049, 1.15), "dp3": (0.63, 13.3)}
+    for variant in args.variants:
+        pol = build(variant)
+        g = torch.Generator().manual_seed(1)
+        obs = {"point_cloud": torch.rand(1, 2, 512, 3, generator=g), "agent_pos": torch.randn(1, 2, 9, generator=g)}
+        noise = torch.randn(1, 4, 4, generator=g)
+        model_module.set_short_sequence_kernels(False)
+        reps = args.repeats if variant == "simple_dp3" else max(3, args.repeats // 4)
+        t_base = time_it(lambda: baseline_predict(pol, obs, noise), reps)
+        ref = baseline_predict(pol, obs, noise)
+        model_module.set_short_sequence_kernels(True)
+        t_fast = time_it(lambda: pol.predict_action(obs, noise=noise), reps)
+        out = pol.predict_action(obs, noise=noise)["action_pred"]
+        diff = float((out - ref).abs().max())
+        o_inf, o_train = official[variant]
+        print(f"{variant}: inference baseline {1e3 * t_base:.1f} ms, optimized {1e3 * t_fast:.1f} ms -> "
+              f"{t_base / t_fast:.2f}x (official ≈ {1e3 * o_inf:.0f} ms: {o_inf / t_fast:.1f}x); "
+              f"max |Δ action| {diff:.1e}")
+        if args.skip_train or (variant == "dp3" and args.train_repeats < 2):
+            continue
+        batch = {"point_cloud": torch.rand(128, 2, 512, 3, generator=g), "agent_pos": torch.randn(128, 2, 9, generator=g),
+                 "action": torch.randn(128, 4, 4, generator=g)}
+        model_module.set_short_sequence_kernels(False)
+        p_base = copy.deepcopy(pol)
+        tb = time_it(train_step_fn(p_base, batch, optimized=False), args.train_repeats, warmup=1)
+        model_module.set_short_sequence_kernels(True)
+        p_fast = copy.deepcopy(pol)
+        tf = time_it(train_step_fn(p_fast, batch, optimized=True), args.train_repeats, warmup=1)
+        print(f"{variant}: train step (B=128) baseline {tb:.3f} s, optimized {tf:.3f} s -> {tb / tf:.2f}x "
+              f"(official ≈ {o_train:.2f} s: {o_train / tf:.1f}x)")
+
+
+if __name__ == "__main__":
+    main()
