@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up dp3-toolkit on a fresh Debian machine with Python 3.11: the system packages it needs, a virtualenv in
 # .venv, PyTorch 2.13.0 (CPU) first, the locked Python packages, then the project in editable mode.
-# --test also installs Chromium for the browser tests.
+# --test also installs Chromium for the browser tests and a zarr 2.12 environment (.venv-zarr2) for the interop test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -26,4 +26,9 @@ pip=(.venv/bin/python -m pip --disable-pip-version-check -q)
 "${pip[@]}" install torch==2.13.0
 "${pip[@]}" install -r .ci/requirements.lock
 "${pip[@]}" install --no-deps --no-build-isolation -e . 2>/dev/null || "${pip[@]}" install --no-deps -e .
+if [[ "${1:-}" == "--test" && ! -x .venv-zarr2/bin/python ]]; then
+  # The official DP3 code's zarr stack, to prove that it reads our datasets (tests/test_store.py).
+  "$py" -m venv .venv-zarr2
+  .venv-zarr2/bin/python -m pip --disable-pip-version-check -q install "zarr==2.12.0" "numcodecs==0.11.0" "numpy==1.26.4"
+fi
 echo "dp3-toolkit is set up in .venv"

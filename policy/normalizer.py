@@ -26,11 +26,21 @@ class Normalizer(nn.Module):
         super().__init__()
         self.params_dict = nn.ModuleDict()
 
-    def fit(self, data: Mapping[str, np.ndarray]) -> Normalizer:
-        """Fit every key on (…, D) arrays; statistics pool all leading dimensions."""
+    def fit(self, data: Mapping[str, np.ndarray], min_range: Mapping[str, float] | None = None) -> Normalizer:
+        """Fit every key on (…, D) arrays; statistics pool all leading dimensions.
+
+        ``min_range`` (per key) widens any channel whose range is below it, symmetrically about its centre. The
+        official code has no such floor; without one, a state channel that barely moves in the demonstrations
+        (e.g. a tool that stays level) gets a huge scale, and the small deviations of closed-loop execution
+        become huge normalized inputs.
+        """
         for key, value in data.items():
             x = np.asarray(value, dtype=np.float64).reshape(-1, np.asarray(value).shape[-1])
             lo, hi = x.min(0), x.max(0)
+            floor = (min_range or {}).get(key, 0.0)
+            if floor > 0:
+                mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, floor / 2)
+                lo, hi = mid - half, mid + half
             rng = hi - lo
             small = rng < RANGE_EPS
             rng = np.where(small, 2.0, rng)

@@ -55,6 +55,7 @@ class TrainConfig:
     eval_every: int | None = None  # epochs; None: about 5 evaluations per run
     eval_episodes: int = 10
     log_every: int = 10  # optimizer steps
+    state_min_range: float = 0.1  # normalizer floor for agent_pos channels (0 = the official behaviour)
     tensorboard: bool = False
     wandb: bool = False
 
@@ -349,7 +350,8 @@ def train(
     policy = DP3Policy(pconf).to(device)
     data = TrainingData(ds, pconf, device)
     if not start:
-        policy.normalizer.fit({k: v for k, v in data.arrays.items()})
+        policy.normalizer.fit({k: v for k, v in data.arrays.items()},
+                              min_range={"agent_pos": cfg.state_min_range})
     steps_per_epoch = max(1, math.ceil(len(data) / (cfg.batch_size * world)))
     epochs = cfg.epochs or max(1, math.ceil(cfg.target_steps / steps_per_epoch))
     total_steps = epochs * steps_per_epoch
@@ -424,7 +426,7 @@ def train(
             sched.step()
             ema.update(policy)
             step += 1
-            losses.append(float(loss))
+            losses.append(loss.detach().item())
             bar.update(1)
             if step % cfg.log_every == 0 or step == total_steps:
                 lr = sched.get_last_lr()[0]

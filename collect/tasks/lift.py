@@ -1,6 +1,7 @@
 """`lift`: grasp a cube from the table and lift it — the short task for fast tests and the default demo.
 
-Randomization: cube centre x ∈ [0.45, 0.60] m, y ∈ [−0.12, 0.12] m, yaw ∈ [−45°, 45°].
+Randomization: cube centre x ∈ [0.47, 0.58] m, y ∈ [−0.10, 0.10] m, yaw ∈ [−30°, 30°] (inside ±45°, so the
+four-fold symmetric cube never looks the same at two grasp yaws).
 Success: the cube's centre is more than 8 cm above its resting height.
 """
 
@@ -19,7 +20,7 @@ class Lift(Task):
     robots = ("gripper",)
     description = "grasp a 4.5 cm cube and lift it"
     default_max_steps = 60
-    randomization = {"cube_x": [0.45, 0.60], "cube_y": [-0.12, 0.12], "cube_yaw_deg": [-45, 45]}
+    randomization = {"cube_x": [0.47, 0.58], "cube_y": [-0.10, 0.10], "cube_yaw_deg": [-30, 30]}
 
     def objects_xml(self) -> str:
         return f"""

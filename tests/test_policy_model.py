@@ -1,0 +1,94 @@
+"""Model internals: variant sizes, exact fast paths (short-sequence kernels, winners-only max-pool backward),
+normalizer, configuration refusals."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from policy import model as model_module
+from policy.dp3 import DP3Policy, PolicyConfig
+from policy.model import ConditionalUnet1D, PointNetEncoder
+from policy.normalizer import Normalizer
+
+
+def _params(m):
+    return sum(p.numel() for n, p in m.named_parameters() if not n.startswith("normalizer"))
+
+
+def test_simple_dp3_has_the_official_parameter_count():
+    assert _params(DP3Policy(PolicyConfig(state_dim=9, action_dim=4, variant="simple_dp3"))) == 7_439_108
+
+
+def test_dp3_has_the_official_parameter_count():
+    with torch.device("meta"):
+        unet = ConditionalUnet1D(4, 256, down_dims=(512, 1024, 2048), blocks_per_level=2)
+    assert sum(p.numel() for p in unet.parameters()) == 255_074_436
+
+
+@pytest.mark.parametrize("length", [1, 2, 4, 8])
+def test_short_sequence_kernels_compute_the_same_unet(length):
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(3, 32, down_dims=(16, 32, 64), blocks_per_level=2).eval()
+    x, t, g = torch.randn(2, 4 * length, 3), torch.tensor([5, 70]), torch.randn(2, 32)
+    with torch.no_grad():
+        model_module.set_short_sequence_kernels(False)
+        ref = unet(x, t, g)
+        model_module.set_short_sequence_kernels(True)
+        fast = unet(x, t, g)
+    torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_winners_only_backward_gives_the_same_gradients():
+    torch.manual_seed(0)
+    enc = PointNetEncoder()
+    pts = torch.rand(6, 200, 3)
+    pts[:, 150:] = 0.0  # zero padding: tied maxima
+    grads = {}
+    for fast in (False, True):
+        model_module.set_short_sequence_kernels(fast)
+        e = copy.deepcopy(enc)
+        out = e(pts)
+        (out * torch.linspace(-1, 1, out.shape[1])).sum().backward()
+        grads[fast] = (out.detach(), {n: p.grad.clone() for n, p in e.named_parameters()})
+    model_module.set_short_sequence_kernels(True)
+    torch.testing.assert_close(grads[True][0], grads[False][0], atol=1e-6, rtol=1e-6)
+    for n in grads[False][1]:
+        torch.testing.assert_close(grads[True][1][n], grads[False][1][n], atol=1e-5, rtol=1e-4)
+
+
+def test_normalizer_limits_mode_and_floor():
+    x = np.array([[0.0, 5.0, 1.0], [2.0, 5.0, 1.00001]])
+    n = Normalizer().fit({"k": x})
+    y = n.normalize("k", torch.tensor(x, dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(y[:, 0], [-1, 1], atol=1e-6)
+    np.testing.assert_allclose(y[:, 1], [0, 0], atol=1e-6)  # constant channel maps to 0
+    back = n.unnormalize("k", torch.tensor(y)).numpy()
+    np.testing.assert_allclose(back, x, atol=1e-5)
+    f = Normalizer().fit({"k": x}, min_range={"k": 0.1})
+    yf = f.normalize("k", torch.tensor(x, dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(yf[:, 0], [-1, 1], atol=1e-6)  # wide channels are unchanged
+    assert np.abs(yf[:, 2]).max() < 1e-3  # a nearly constant channel no longer blows up
+
+
+@pytest.mark.parametrize("kwargs, msg", [({"horizon": 6}, "multiple of 4"), ({"horizon": 0}, "multiple of 4"),
+                                         ({"n_obs_steps": 5}, "n_obs_steps"), ({"n_action_steps": 4}, "n_action_steps"),
+                                         ({"variant": "big"}, "variant"), ({"scheduler": "euler"}, "scheduler")])
+def test_bad_configurations_are_refused(kwargs, msg):
+    with pytest.raises(ValueError, match=msg):
+        PolicyConfig(state_dim=7, action_dim=7, **kwargs)
+
+
+@pytest.mark.parametrize("scheduler", ["ddim", "ddpm", "dpmsolver++"])
+def test_schedulers_sample_actions_in_range(scheduler):
+    torch.manual_seed(0)
+    pol = DP3Policy(PolicyConfig(state_dim=7, action_dim=7, num_points=64, scheduler=scheduler,
+                                 num_inference_steps=10 if scheduler != "ddpm" else 100))
+    pol.normalizer.fit({"action": np.random.rand(50, 7), "agent_pos": np.random.rand(50, 7),
+                        "point_cloud": np.random.rand(50, 3)})
+    out = pol.predict_action({"point_cloud": torch.rand(3, 2, 64, 3), "agent_pos": torch.rand(3, 2, 7)})
+    assert out["action"].shape == (3, 3, 7) and out["action_pred"].shape == (3, 4, 7)
+    assert torch.isfinite(out["action"]).all()

@@ -1,0 +1,170 @@
+"""dp3-train / dp3-eval / the deployment API on a small recorded dataset: run folder contents, resume after
+kill -9 at the same step, refusals, torchrun DDP with two CPU processes, ONNX export."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from dataset.store import DatasetWriter, open_dataset
+from policy.deploy import Policy
+from policy.train import TrainConfig, TrainingError, load_checkpoint, train
+
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[1]
+FAST = ["--batch-size", "16", "--eval-episodes", "0", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def lift(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "lift.zarr"
+    r = subprocess.run([str(BIN / "dp3-collect"), "--source", "scripted", "--episodes", "2", "--out", str(out),
+                        "--no-mcap", "--num-points", "128"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _train(*args, timeout=600):
+    return subprocess.run([str(BIN / "dp3-train"), *args], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "DP3_PROGRESS": "0"})
+
+
+def test_training_run_folder(lift, tmp_path):
+    run = tmp_path / "run"
+    r = _train(str(lift), "--out", str(run), "--steps", "30", "--checkpoint-every", "10", *FAST)
+    assert r.returncode == 0, r.stderr
+    assert "trained 30 steps" in r.stdout
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["policy"]["horizon"] == 4 and cfg["policy"]["n_obs_steps"] == 2 and cfg["policy"]["num_points"] == 128
+    assert cfg["policy"]["state_dim"] == 7 and cfg["train"]["lr"] == 1e-4 and cfg["dataset"]["task"] == "lift"
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [10, 20, 30]
+    assert (run / "metrics.csv").read_text().startswith("step,epoch,kind,loss")
+    assert (run / "loss.png").stat().st_size > 1000
+    ck = load_checkpoint(run / "latest.pt")
+    assert ck["step"] == 30 and {"model", "ema", "optimizer", "lr_scheduler", "fingerprint"} <= set(ck)
+    assert ck["layout"]["action_dim"] == 7 and ck["crop_box"] and ck["camera"]["width"] == 84
+    # the deployment API: history, chunk shape, raw points
+    policy = Policy.load(run / "latest.pt", device="cpu")
+    ep = open_dataset(lift).episode(0)
+    policy.reset()
+    chunk = policy.act({"point_cloud": ep["point_cloud"][0], "agent_pos": ep["state"][0]})
+    assert chunk.shape == (3, 7) and np.isfinite(chunk).all()
+    assert len(policy.history) == 2
+    raw = np.random.default_rng(0).uniform([0.3, -0.3, 0.0], [0.8, 0.3, 0.4], (5000, 3))
+    assert policy.act({"points": raw, "agent_pos": ep["state"][1]}).shape == (3, 7)
+    with pytest.raises(ValueError, match="agent_pos has 3 values"):
+        policy.act({"point_cloud": ep["point_cloud"][0], "agent_pos": np.zeros(3)})
+
+
+def _weights(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_resume_after_kill_9_continues_at_the_same_step(lift, tmp_path):
+    ref = tmp_path / "ref"
+    assert _train(str(lift), "--out", str(ref), "--steps", "60", "--checkpoint-every", "20", *FAST).returncode == 0
+    run = tmp_path / "killed"
+    proc = subprocess.Popen([str(BIN / "dp3-train"), str(lift), "--out", str(run), "--steps", "60",
+                             "--checkpoint-every", "20", *FAST], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (run / "latest.pt").exists():
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    step = load_checkpoint(run / "latest.pt")["step"]
+    assert 20 <= step < 60
+    r = _train(str(lift), "--out", str(run), "--resume", *FAST)
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in rows if r["kind"] == "train"]
+    assert steps[-1] == 60 and steps == sorted(set(steps))  # continued, no restart from 0
+    a, b = _weights(ref / "latest.pt"), _weights(run / "latest.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
+
+
+def test_refusals(lift, tmp_path):
+    r = _train(str(lift), "--out", str(tmp_path / "h6"), "--horizon", "6", *FAST)
+    assert r.returncode == 1 and "horizon must be a positive multiple of 4" in r.stderr
+    empty = tmp_path / "empty.zarr"
+    DatasetWriter.create(empty, {"robot": "gripper", "task": "lift"})
+    r = _train(str(empty), "--out", str(tmp_path / "e"), *FAST)
+    assert r.returncode == 1 and "DP3 needs" in r.stderr or "no episodes" in r.stderr
+    nan = tmp_path / "nan.zarr"
+    import shutil
+
+    shutil.copytree(lift, nan)
+    root = zarr.open_group(str(nan), mode="r+")
+    root["data"]["state"][5, 2] = np.nan
+    r = _train(str(nan), "--out", str(tmp_path / "n"), *FAST)
+    assert r.returncode == 1 and "data/state has NaN or inf at frame 5" in r.stderr
+    # resuming a run with a dataset of another layout
+    run = tmp_path / "run"
+    assert _train(str(lift), "--out", str(run), "--steps", "5", *FAST).returncode == 0
+    other = tmp_path / "other.zarr"
+    ds = open_dataset(lift)
+    w = DatasetWriter.create(other, {**ds.attrs, "action_names": ds.attrs["action_names"][:6]})
+    ep = ds.episode(0)
+    ep["action"] = ep["action"][:, :6]
+    w.add_episode(ep)
+    r = _train(str(other), "--out", str(run), "--resume", *FAST)
+    assert r.returncode == 1 and "different dataset layout" in r.stderr
+    r = _train(str(lift), "--out", str(run), *FAST)
+    assert r.returncode == 1 and "already holds a run" in r.stderr
+    r = subprocess.run([str(BIN / "dp3-eval"), str(tmp_path / "missing.pt")], capture_output=True, text=True)
+    assert r.returncode == 1 and "no such checkpoint" in r.stderr
+
+
+def test_eval_cli_workers_video_and_onnx(lift, tmp_path):
+    run = tmp_path / "run"
+    assert _train(str(lift), "--out", str(run), "--steps", "5", *FAST).returncode == 0
+    out = tmp_path / "eval.json"
+    video = tmp_path / "ep.mp4"
+    r = subprocess.run([str(BIN / "dp3-eval"), str(run / "latest.pt"), "--episodes", "2", "--workers", "2",
+                        "--json", str(out), "--video", str(video), "--device", "cpu"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["episodes"] == 2 and [e["seed"] for e in res["per_episode"]] == [0, 1]
+    assert 0 <= res["ci95"][0] <= res["success_rate"] <= res["ci95"][1] <= 1
+    assert "95 % CI" in r.stdout and video.stat().st_size > 1000
+    onnx_path = tmp_path / "denoiser.onnx"
+    r = subprocess.run([str(BIN / "dp3-eval"), str(run / "latest.pt"), "--export-onnx", str(onnx_path)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    ort = pytest.importorskip("onnxruntime")
+    policy = Policy.load(run / "latest.pt", device="cpu")
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    x, t, g = np.random.randn(2, 4, 7).astype(np.float32), np.array([10, 90]), np.random.randn(2, 256).astype(
+        np.float32)
+    got = sess.run(None, {"sample": x, "timestep": t, "global_cond": g})[0]
+    with torch.no_grad():
+        want = policy.net.model(torch.tensor(x), torch.tensor(t), torch.tensor(g)).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-4)
+
+
+def test_ddp_with_two_cpu_processes(lift, tmp_path):
+    run = tmp_path / "ddp"
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                        "29561", str(BIN / "dp3-train"), str(lift), "--out", str(run), "--steps", "6",
+                        "--device", "cpu", "--checkpoint-every", "3", *FAST],
+                       capture_output=True, text=True, timeout=600, env={**os.environ, "DP3_PROGRESS": "0",
+                                                                         "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.count("trained") == 1  # rank 0 reports
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["world_size"] == 2
+    ck = load_checkpoint(run / "latest.pt")
+    assert ck["step"] > 0 and ck["step"] == cfg["train"]["total_steps"]
