@@ -101,8 +101,10 @@ class DP3Policy(nn.Module):
         self.noise_scheduler = make_scheduler(config.scheduler, config.num_train_timesteps)
         self._ac = torch.as_tensor(self.noise_scheduler.alphas_cumprod, dtype=torch.float32)
         #: Run sampling through a traced, frozen and inference-optimised copy of the UNet (fixed batch size and
-        #: horizon, re-built whenever the weights change). Same outputs to ~1e-6; about twice as fast on CPU.
-        self.jit_inference = True
+        #: horizon, re-built whenever the weights change). Same outputs to ~1e-6. It removes per-op Python
+        #: overhead, which dominates small models on a CPU (Simple DP3); DP3's 255 M weights are bound by memory
+        #: traffic instead, where the frozen copy only costs memory, so it is on for models under 50 M parameters.
+        self.jit_inference = sum(p.numel() for p in self.model.parameters()) < 50_000_000
         self._jit_cache: dict[tuple, torch.jit.ScriptModule] = {}
 
     @property
