@@ -159,7 +159,7 @@ class Task(ABC):
   </asset>
   <worldbody>
     <light pos="0.6 0.3 1.8" dir="-0.2 -0.1 -1" directional="true" diffuse="0.5 0.5 0.5"/>
-    <geom name="floor" type="plane" pos="0 0 -0.76" size="4 4 0.1" rgba="0.35 0.36 0.38 1" contype="1" conaffinity="3"/>
+    <geom name="floor" type="box" pos="0 0 -0.81" size="4 4 0.05" rgba="0.35 0.36 0.38 1" contype="1" conaffinity="3"/>
     <geom name="table" type="box" size="0.62 0.75 0.02" pos="0.42 0 -0.02" material="table"
           contype="1" conaffinity="3" friction="0.8 0.005 0.0001"/>
     <camera name="front" pos="{pos}" xyaxes="{xy}" fovy="{self.camera_fovy}"/>
@@ -222,11 +222,13 @@ class Task(ABC):
         q_prev, tool_prev = self._q_cmd, self._tool_cmd
         n = self.n_substeps
         ramp = max(1, int(0.6 * n))  # reach the new targets within the period, then let the arm settle
-        for i in range(1, n + 1):
-            a = min(1.0, i / ramp)
+        for i in range(1, ramp + 1):
+            a = i / ramp
             self.data.ctrl[self._arm_act] = q_prev + a * (q_target - q_prev)
             self.data.ctrl[self._tool_act] = tool_prev + a * (tool - tool_prev)
             mujoco.mj_step(self.model, self.data)
+        if n > ramp:  # targets reached: hold them for the rest of the period in one call
+            mujoco.mj_step(self.model, self.data, nstep=n - ramp)
         self._q_cmd, self._tool_cmd = q_target, tool
         self.steps += 1
         self.after_step()

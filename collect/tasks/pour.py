@@ -1,6 +1,6 @@
 """`pour` (gripper): pick up a bowl holding small balls, pour them into a container, put the bowl back upright.
 
-The bowl (r 5.5 cm, 6 cm walls) is grasped by its rim on the side away from the container, carried over the
+The bowl (r 5.5 cm, 6 cm walls of 12 segments) is grasped by its rim on the side away from the container, carried over the
 container, tilted about the world x axis to pour, then set back down where it was and released.
 
 Randomization: bowl centre x ∈ [0.46, 0.56], y ∈ [−0.17, −0.11]; container centre x ∈ [0.46, 0.58],
@@ -22,7 +22,7 @@ WALL_H = 0.03  # half height
 BASE_H = 0.004  # half thickness of the base disc
 BALL_R = 0.01
 N_BALLS = 8
-N_WALL = 16
+N_WALL = 12
 BOX_IN = 0.075  # container inner half size
 BOX_H = 0.035  # container wall half height
 
