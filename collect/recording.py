@@ -90,16 +90,8 @@ def log_episode(log: McapLogger, task: Task, frames: dict[str, np.ndarray], epis
     log.log_event(t0, "start", episode, seed)
     n = len(frames["action"])
     for i in range(n):
-        t = t0 + float(frames["timestamp"][i])
-        if "depth" in frames:
-            log.log_depth(t, frames["depth"][i])
-        if "img" in frames:
-            log.log_rgb(t, frames["img"][i])
-        if "point_cloud" in frames:
-            log.log_point_cloud(t, frames["point_cloud"][i])
-        log.log_joint_state(t, names, frames["joint_pos"][i], frames["joint_vel"][i])
-        log.log_vector("/robot/state", t, task.action_names, frames["state"][i])
-        log.log_vector("/robot/action", t, task.action_names, frames["action"][i])
+        log.log_frame(t0 + float(frames["timestamp"][i]), {k: v[i] for k, v in frames.items()}, names,
+                      task.action_names, task.action_names)
     t_end = t0 + (float(frames["timestamp"][-1]) if n else 0.0) + 1.0 / task.config.control_hz
     log.log_event(t_end, "save", episode, seed, success)
     return t_end

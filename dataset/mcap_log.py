@@ -258,6 +258,22 @@ class McapLogger:
         self._write("/episode", t, {"timestamp": _stamp(t), "event": event, "episode": int(episode),
                                     "seed": int(seed), "success": bool(success)})
 
+    def log_frame(self, t: float, frame: dict[str, np.ndarray], joint_names: Sequence[str] = (),
+                  state_names: Sequence[str] = (), action_names: Sequence[str] = ()) -> None:
+        """One dataset frame (keys as in the store: point_cloud, depth, img, joint_pos/vel, state, action)."""
+        if "point_cloud" in frame:
+            self.log_point_cloud(t, frame["point_cloud"])
+        if "depth" in frame:
+            self.log_depth(t, frame["depth"])
+        if "img" in frame:
+            self.log_rgb(t, frame["img"])
+        if "joint_pos" in frame:
+            self.log_joint_state(t, joint_names, frame["joint_pos"], frame.get("joint_vel"))
+        if "state" in frame:
+            self.log_vector("/robot/state", t, state_names, frame["state"])
+        if "action" in frame:
+            self.log_vector("/robot/action", t, action_names, frame["action"])
+
     def close(self) -> None:
         if not self._closed:
             self._writer.finish()

@@ -164,14 +164,20 @@ def _sibling(path: str, tag: str) -> str:
     return str(p.with_name(f"{p.name}.{tag}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"))
 
 
-def _rewrite(path: str, build: Callable[[str], None], backup: bool) -> str | None:
-    """Build a replacement store beside ``path``, then swap it in. Returns the backup path (or None)."""
+def _build_beside(path: str, build: Callable[[str], None]) -> str:
+    """Build a store in a temporary folder beside ``path`` (removed again if building fails); returns it."""
     tmp = _sibling(path, "tmp")
     try:
         build(tmp)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return tmp
+
+
+def _rewrite(path: str, build: Callable[[str], None], backup: bool) -> str | None:
+    """Build a replacement store beside ``path``, then swap it in. Returns the backup path (or None)."""
+    tmp = _build_beside(path, build)
     bak = _sibling(path, "bak")
     os.replace(path, bak)
     os.replace(tmp, path)
@@ -223,13 +229,7 @@ def merge(inputs: Sequence[str | os.PathLike], out: str | os.PathLike, *, progre
         for ds in sets:
             copy_episodes(ds, w, list(range(ds.n_episodes)), progress=progress, desc=f"merge {Path(ds.path).name}")
 
-    tmp = _sibling(o, "tmp")
-    try:
-        build(tmp)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    os.replace(tmp, o)
+    os.replace(_build_beside(o, build), o)
     return sum(ds.n_episodes for ds in sets)
 
 
@@ -268,14 +268,11 @@ def reprocess(
 
     meta = {**ds.attrs, "num_points": n, "point_channels": proc.config.channels,
             "crop_box": crop.as_list() if crop else None, "reprocessed_from": p}
-    tmp = _sibling(o, "tmp")
-    try:
+    def build(tmp: str) -> None:
         w = DatasetWriter.create(tmp, meta)
         copy_episodes(ds, w, list(range(ds.n_episodes)), transform=transform, progress=progress, desc="reprocess")
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    os.replace(tmp, o)
+
+    os.replace(_build_beside(o, build), o)
     return ds.n_episodes
 
 
@@ -298,21 +295,9 @@ def export_mcap(path: str | os.PathLike, out: str | os.PathLike, *, progress: Pr
             log.log_event(t, "start", i, e.seed)
             if "intrinsics" in cam:
                 log.log_calibration(t, np.asarray(cam["intrinsics"]), cam["width"], cam["height"])
+            names = ds.attrs.get("joint_names") or []
             for f in range(e.length):
-                tf = t + f / hz
-                if "point_cloud" in frames:
-                    log.log_point_cloud(tf, frames["point_cloud"][f])
-                if "depth" in frames:
-                    log.log_depth(tf, frames["depth"][f])
-                if "img" in frames:
-                    log.log_rgb(tf, frames["img"][f])
-                if "joint_pos" in frames:
-                    log.log_joint_state(tf, ds.attrs.get("joint_names") or [], frames["joint_pos"][f],
-                                        frames["joint_vel"][f] if "joint_vel" in frames else None)
-                if "state" in frames:
-                    log.log_vector("/robot/state", tf, state_names, frames["state"][f])
-                if "action" in frames:
-                    log.log_vector("/robot/action", tf, action_names, frames["action"][f])
+                log.log_frame(t + f / hz, {k: v[f] for k, v in frames.items()}, names, state_names, action_names)
             t += e.length / hz
             log.log_event(t, "save", i, e.seed, e.success)
             t += 1.0

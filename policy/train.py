@@ -239,25 +239,21 @@ class RunLog:
         rows = self.rows()
         train = [r for r in rows if r["kind"] == "train"]
         evals = [r for r in rows if r["kind"] == "eval"]
-        if train:
+        for series, key, label, name, scale in ((train, "loss", "training loss (MSE)", "loss.png", 1.0),
+                                                (evals, "success_rate", "success rate (%)", "success.png", 100.0)):
+            if not series:
+                continue
             fig, ax = plt.subplots(figsize=(6, 3.5))
-            ax.plot([r["step"] for r in train], [r["loss"] for r in train])
-            ax.set_yscale("log")
+            ax.plot([r["step"] for r in series], [scale * r[key] for r in series], marker="o" if scale != 1 else None)
+            if key == "loss":
+                ax.set_yscale("log")
+            else:
+                ax.set_ylim(-5, 105)
             ax.set_xlabel("optimizer step")
-            ax.set_ylabel("training loss (MSE)")
+            ax.set_ylabel(label)
             ax.grid(alpha=0.3)
             fig.tight_layout()
-            fig.savefig(self.dir / "loss.png", dpi=100)
-            plt.close(fig)
-        if evals:
-            fig, ax = plt.subplots(figsize=(6, 3.5))
-            ax.plot([r["step"] for r in evals], [100 * r["success_rate"] for r in evals], marker="o")
-            ax.set_ylim(-5, 105)
-            ax.set_xlabel("optimizer step")
-            ax.set_ylabel("success rate (%)")
-            ax.grid(alpha=0.3)
-            fig.tight_layout()
-            fig.savefig(self.dir / "success.png", dpi=100)
+            fig.savefig(self.dir / name, dpi=100)
             plt.close(fig)
 
     def close(self) -> None:
