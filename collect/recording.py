@@ -68,15 +68,11 @@ def mcap_path_for(dataset: str | Path) -> Path:
 def log_step(log: McapLogger, task: Task, obs: dict[str, np.ndarray], action: np.ndarray, t: float) -> None:
     """One control step on the MCAP log: images, cloud, joint state, agent_pos and the action."""
     names = [*task.robot.roles.arm_joints, *task.robot.roles.tool_joints]
-    if "depth" in obs:
-        log.log_depth(t, obs["depth"])
+    frame = {"state": obs["agent_pos"], "action": action, "joint_pos": obs["joint_pos"], "joint_vel": obs["joint_vel"],
+             **{k: obs[k] for k in ("point_cloud", "depth") if k in obs}}
     if "rgb" in obs:
-        log.log_rgb(t, obs["rgb"])
-    if "point_cloud" in obs:
-        log.log_point_cloud(t, obs["point_cloud"])
-    log.log_joint_state(t, names, obs["joint_pos"], obs["joint_vel"])
-    log.log_vector("/robot/state", t, task.action_names, obs["agent_pos"])
-    log.log_vector("/robot/action", t, task.action_names, action)
+        frame["img"] = obs["rgb"]
+    log.log_frame(t, frame, names, task.action_names, task.action_names)
     pos, rot = task.tcp_pose()
     tcp = np.eye(4)
     tcp[:3, :3], tcp[:3, 3] = rot, pos
