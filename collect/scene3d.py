@@ -14,7 +14,6 @@ import numpy as np
 import trimesh
 import viser
 
-from collect.rotations import quat_to_matrix  # noqa: F401  (re-exported for callers that pose by matrix)
 
 _ANCHORS = np.array(
     [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float32

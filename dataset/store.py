@@ -126,6 +126,17 @@ def _open_group(path: str | os.PathLike, mode: str, storage_options: dict | None
         raise
 
 
+def _store_exists(path: str, storage_options: dict | None = None) -> bool:
+    """Whether a zarr group already lives at ``path`` (local folder or fsspec URL)."""
+    if not _is_url(path):
+        return (Path(path) / ".zgroup").exists() or (Path(path) / "zarr.json").exists()
+    try:
+        zarr.open_group(path, mode="r", storage_options=_storage_options(path, storage_options))
+        return True
+    except Exception:
+        return False
+
+
 def _array_names(group: zarr.Group) -> list[str]:
     """Array names of a group. A concurrent writer's atomic-rename temp files may show up in a listing; zarr warns
     about them and skips them, which is right."""
@@ -298,7 +309,7 @@ class DatasetWriter:
         p = str(path)
         if zarr_format not in (2, 3):
             raise ValueError(f"zarr_format must be 2 or 3, got {zarr_format!r}")
-        if not _is_url(p) and Path(p).exists() and not overwrite:
+        if not overwrite and _store_exists(p, storage_options):
             raise IncompatibleDatasetError(f"{p} already exists; append to it, or pass overwrite=True to replace it")
         root = zarr.open_group(
             p, mode="w", zarr_format=zarr_format,
@@ -339,7 +350,7 @@ class DatasetWriter:
         storage_options: dict | None = None,
     ) -> DatasetWriter:
         p = str(path)
-        exists = (Path(p) / ".zgroup").exists() or (Path(p) / "zarr.json").exists() if not _is_url(p) else False
+        exists = _store_exists(p, storage_options)
         if not _is_url(p) and Path(p).exists() and not exists:
             raise NotADatasetError(f"{p} exists but is not a zarr dataset; choose another --out path")
         if exists:

@@ -265,6 +265,12 @@ def test_fsspec_urls(tmp_path):
     mem = DatasetWriter.create("memory://bucket/data.zarr", META)
     mem.add_episode(episode(3), seed=3)
     assert open_dataset("memory://bucket/data.zarr").episode_info(0).seed == 3
+    # an existing remote store is appended to, never recreated
+    with pytest.raises(IncompatibleDatasetError, match="already exists"):
+        DatasetWriter.create(url, META)
+    again = DatasetWriter.open_or_create(url, META)
+    again.add_episode(episode(1), seed=2)
+    assert [e.seed for e in open_dataset(url).episodes()] == [1, 2]
 
 
 def test_windows_follow_dp3_sampler_semantics_in_memory_and_lazily(tmp_path):
