@@ -49,7 +49,8 @@ def test_round_trip_of_every_key_and_metadata(tmp_path):
         assert info.duration == pytest.approx((10 + s) / 10.0)
     for k, v in META.items():
         assert ds.attrs[k] == v
-    assert ds.attrs["schema_version"] == 1 and "mujoco" in ds.attrs["software"] or "zarr" in ds.attrs["software"]
+    assert ds.attrs["schema_version"] == 1
+    assert {"zarr", "numpy", "numcodecs"} <= set(ds.attrs["software"])
     frame = ds.frame(1, 3)
     np.testing.assert_array_equal(frame["depth"], episode(1, 11)["depth"][3])
     # zarr format 2 with DP3's codec

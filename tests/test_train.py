@@ -101,7 +101,7 @@ def test_refusals(lift, tmp_path):
     empty = tmp_path / "empty.zarr"
     DatasetWriter.create(empty, {"robot": "gripper", "task": "lift"})
     r = _train(str(empty), "--out", str(tmp_path / "e"), *FAST)
-    assert r.returncode == 1 and "DP3 needs" in r.stderr or "no episodes" in r.stderr
+    assert r.returncode == 1 and "DP3 needs data/point_cloud, data/state and data/action" in r.stderr
     nan = tmp_path / "nan.zarr"
     import shutil
 

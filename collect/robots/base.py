@@ -72,14 +72,6 @@ class Robot:
         """Names of ``agent_pos`` / action dimensions: TCP position, TCP rotation vector, then the tool."""
         return ("ee_x", "ee_y", "ee_z", "ee_rx", "ee_ry", "ee_rz", *self.roles.tool_names)
 
-    @property
-    def tool_low_high(self) -> tuple[np.ndarray, np.ndarray]:
-        """Command range of the tool part of an action, read from the tool actuators' ctrlrange."""
-        model = self.spec().compile()
-        ids = [_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a, self.name) for a in self.roles.tool_actuators]
-        rng = model.actuator_ctrlrange[ids]
-        return rng[:, 0].copy(), rng[:, 1].copy()
-
     def validate(self) -> None:
         """Compile the robot and check that every role names an element of the right kind; raise `RobotModelError`."""
         try:

@@ -92,6 +92,8 @@ class Task(ABC):
         self._arm_act = np.array([self.model.actuator(ROBOT_PREFIX + a).id for a in r.arm_actuators])
         self._tool_act = np.array([self.model.actuator(ROBOT_PREFIX + a).id for a in r.tool_actuators])
         self._tool_state = np.asarray(r.tool_state, dtype=float)
+        self._joint_qadr = np.concatenate([self._arm_qadr, self._tool_qadr])  # full joint state, arm then tool
+        self._joint_dadr = np.concatenate([self._arm_dadr, self._tool_dadr])
         self._tcp = self.model.site(ROBOT_PREFIX + r.tcp_site).id
         self.tool_low, self.tool_high = self.model.actuator_ctrlrange[self._tool_act].T.copy()
         self.ik = ArmIK(self.robot)
@@ -268,8 +270,8 @@ class Task(ABC):
     def observe(self) -> dict[str, np.ndarray]:
         obs = {
             "agent_pos": self.agent_pos(),
-            "joint_pos": self.data.qpos[np.concatenate([self._arm_qadr, self._tool_qadr])].astype(np.float32),
-            "joint_vel": self.data.qvel[np.concatenate([self._arm_dadr, self._tool_dadr])].astype(np.float32),
+            "joint_pos": self.data.qpos[self._joint_qadr].astype(np.float32),
+            "joint_vel": self.data.qvel[self._joint_dadr].astype(np.float32),
         }
         if self.camera is not None:
             depth = self.camera.render_depth(self.data)
