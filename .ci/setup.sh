@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Sets up dp3-toolkit on a fresh Debian machine with Python 3.11: the system packages it needs, a virtualenv in
 # .venv, PyTorch 2.13.0 (CPU) first, the locked Python packages, then the project in editable mode.
-# --test also installs Chromium for the browser tests and a zarr 2.12 environment (.venv-zarr2) for the interop test.
+# --test also installs Chromium for the browser tests, a zarr 2.12 environment (.venv-zarr2) for the interop test,
+# and a MediaPipe environment (.venv-hand: the 'hand' extra, whose protobuf<5 cannot share .venv with onnx) for the
+# hand-tracking test on a real video.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -30,5 +32,12 @@ if [[ "${1:-}" == "--test" && ! -x .venv-zarr2/bin/python ]]; then
   # The official DP3 code's zarr stack, to prove that it reads our datasets (tests/test_store.py).
   "$py" -m venv .venv-zarr2
   .venv-zarr2/bin/python -m pip --disable-pip-version-check -q install "zarr==2.12.0" "numcodecs==0.11.0" "numpy==1.26.4"
+fi
+if [[ "${1:-}" == "--test" && ! -f .venv-hand/.complete ]]; then
+  "$py" -m venv .venv-hand
+  hpip=(.venv-hand/bin/python -m pip --disable-pip-version-check -q)
+  "${hpip[@]}" install -r .ci/requirements-hand.lock
+  "${hpip[@]}" install --force-reinstall --no-deps opencv-python-headless==5.1.0.95  # over contrib's GUI build
+  "${hpip[@]}" install --no-deps -e . && touch .venv-hand/.complete
 fi
 echo "dp3-toolkit is set up in .venv"

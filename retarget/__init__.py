@@ -1,2 +1,27 @@
-"""Human-hand landmarks to Allegro joint targets with mink IK (wrist → arm, fingers → hand). Standalone: it takes a
-MuJoCo model and does not import ``collect``. Not implemented yet (issue #5)."""
+"""Vision-based human-hand retargeting to a robot hand and its arm, with mink IK in MuJoCo.
+
+Standalone: it takes a MuJoCo model (MJCF path, string or MjSpec) and never imports ``collect``. The path of one
+frame: a source (`open_source`) yields a `HandFrame` (21 landmarks, optional wrist pose) → `Retargeter.step` puts
+the landmarks in the wrist frame, solves the fingers (`HandRetargeter`: DexPilot/vector costs on a mink
+`VectorTask`) and the arm (`WristMapper` + `ArmSolver`) → `RetargetOutput` → `Retargeter.action(out, names)` in the
+workcell's action layout.
+"""
+
+from retarget.arm import ArmSolver, WristMapper
+from retarget.config import ALLEGRO_RIGHT, HandModel, RetargetConfig
+from retarget.errors import HandModelError, LandmarkError, RetargetError, SourceError
+from retarget.hand import HandRetargeter
+from retarget.landmarks import HandFrame, check_landmarks, wrist_frame
+from retarget.metrics import RetargetMetrics, evaluate
+from retarget.retargeter import Retargeter, RetargetOutput
+from retarget.scale import calibrate_scale
+from retarget.sources import (HandSource, LandmarkFile, MediaPipeSource, VisionProSource, open_source,
+                              save_landmarks)
+from retarget.vector_task import VectorTask
+
+__all__ = [
+    "ALLEGRO_RIGHT", "ArmSolver", "HandFrame", "HandModel", "HandModelError", "HandRetargeter", "HandSource",
+    "LandmarkError", "LandmarkFile", "MediaPipeSource", "RetargetConfig", "RetargetError", "RetargetMetrics",
+    "RetargetOutput", "Retargeter", "SourceError", "VectorTask", "VisionProSource", "WristMapper",
+    "calibrate_scale", "check_landmarks", "evaluate", "open_source", "save_landmarks", "wrist_frame",
+]
