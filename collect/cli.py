@@ -5,6 +5,8 @@ Examples::
     dp3-collect --robot gripper --source scripted --episodes 10          # headless, the task's expert
     dp3-collect --robot gripper                                           # keyboard teleop, browser view
     dp3-collect --robot allegro --task drill --source scripted --workers 2
+    dp3-collect --robot allegro --hand-source webcam:0                   # hand tracking, browser view
+    dp3-collect --robot allegro --hand-source video:hand.mp4 --no-browser --keep-failures   # headless replay
 """
 
 from __future__ import annotations
@@ -49,7 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--height", type=int, default=84, help="depth camera height (px)")
     ap.add_argument("--rgb", action="store_true", help="also record RGB images (data/img)")
     ap.add_argument("--num-points", type=int, default=1024, help="points per cloud after FPS (512 or 1024)")
-    ap.add_argument("--hand-source", help="hand tracking input: webcam:0, video:PATH, file:PATH, visionpro:IP")
+    ap.add_argument("--hand-source", help="hand tracking input (implies --source hand): webcam:N (default), "
+                                          "video:PATH, file:PATH (.npz landmarks), visionpro:IP")
+    ap.add_argument("--retarget", choices=("dexpilot", "vector"), default="dexpilot",
+                    help="finger retargeting cost (hand source)")
+    ap.add_argument("--workspace-scale", type=float, default=1.0,
+                    help="hand source: robot motion per metre of wrist motion")
     return ap
 
 
@@ -70,11 +77,12 @@ def _run(args: argparse.Namespace) -> int:
     task_name = args.task or default_task(robot.name)
     if task_name not in list_tasks(robot.name):
         make_task(task_name, robot.name, TaskConfig(render=False))  # raises the precise error
-    source = args.source or ("hand" if robot.kind == "hand" else "keyboard")
-    if source == "hand":
-        print("dp3-collect: error: the hand-tracking source is not available yet (retargeting lands with issue #5); "
-              "use --source keyboard or --source scripted", file=sys.stderr)
-        return 2
+    source = args.source or ("hand" if robot.kind == "hand" or args.hand_source else "keyboard")
+    if args.hand_source and source != "hand":
+        raise ValueError(f"--hand-source needs --source hand (got --source {source})")
+    if source == "hand" and robot.kind != "hand":
+        raise ValueError(f"--source hand drives a robot hand; robot {robot.name!r} has a gripper "
+                         f"(use --robot allegro, or --source keyboard)")
     if args.episodes is not None and args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
     if args.workers <= 0:
@@ -83,6 +91,7 @@ def _run(args: argparse.Namespace) -> int:
     config = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
                         num_points=args.num_points, terminate_on_success=(source == "scripted"))
     task = make_task(task_name, robot.name, config)
+    driver = _hand_driver(args, task) if source == "hand" else None  # before the store: a bad source changes nothing
     meta = dataset_metadata(task)
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = DatasetWriter.open_or_create(out, meta)
@@ -98,7 +107,7 @@ def _run(args: argparse.Namespace) -> int:
         if source == "scripted":
             task.close()
             return _scripted(args, task_name, robot.name, config, writer, log, first_seed, out, resumed)
-        return _teleop(args, task, writer, log, first_seed, out, source)
+        return _teleop(args, task, writer, log, first_seed, out, source, driver)
     finally:
         if log is not None:
             log.close()
@@ -142,26 +151,49 @@ def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resu
     return 0
 
 
-def _teleop(args, task, writer, log, first_seed, out, source) -> int:
+def _hand_driver(args, task):
+    from collect.hand_teleop import HandDriver
+    from retarget import RetargetConfig, RetargetError, open_source
+
+    try:
+        source = open_source(args.hand_source or "webcam:0")
+        config = RetargetConfig(method=args.retarget, workspace_scale=args.workspace_scale,
+                                default_dt=1.0 / 30)
+        return HandDriver(task, source, config)
+    except RetargetError as exc:
+        raise ValueError(f"--hand-source {args.hand_source or 'webcam:0'}: {exc}") from exc
+
+
+def _teleop(args, task, writer, log, first_seed, out, source, driver=None) -> int:
     from collect.live import LiveCollector
     from collect.terminal import TerminalKeys
 
+    recorded = driver is not None and not driver.live
     use_terminal = TerminalKeys.available()
-    if args.no_browser and not use_terminal:
+    if args.no_browser and not use_terminal and not recorded:
         raise ValueError("keyboard teleop needs a terminal (stdin is not a TTY) or the browser view")
     terminal = TerminalKeys() if use_terminal else None
     collector = LiveCollector(task, writer, log, first_seed=first_seed, source=source,
                               keep_failures=args.keep_failures, max_episodes=args.episodes,
-                              port=None if args.no_browser else args.port, host=args.host, terminal=terminal)
+                              port=None if args.no_browser else args.port, host=args.host, terminal=terminal,
+                              driver=driver)
     if collector.server is not None:
         print(f"browser view: {collector.url}", flush=True)
-    print(f"recording {task.name} with {task.robot.name} into {out} ({writer.n_episodes} episodes so far); "
-          f"B start · Enter save · X discard · Z re-record · P reset · Esc quit", flush=True)
+    if recorded:
+        print(f"replaying {args.hand_source} onto {task.robot.name} in {task.name} into {out} "
+              f"({writer.n_episodes} episodes so far); recording starts now and ends with the source", flush=True)
+    else:
+        print(f"recording {task.name} with {task.robot.name} into {out} ({writer.n_episodes} episodes so far); "
+              f"B start · Enter save · X discard · Z re-record · P reset · Esc quit"
+              + (" · space clutch" if driver else ""), flush=True)
     if terminal is not None:
         with terminal:
             status = collector.run()
     else:
         status = collector.run()
+    if driver is not None:
+        driver.close()
+        print(f"retargeted {driver.frames_used} hand frames", flush=True)
     print(f"saved {status.saved} episodes to {out} ({writer.n_episodes} in total)", flush=True)
     return 0
 

@@ -59,6 +59,7 @@ class LiveCollector:
         host: str = "127.0.0.1",
         terminal=None,
         out=print,
+        driver=None,
     ) -> None:
         self.task = task
         self.writer = writer
@@ -68,6 +69,8 @@ class LiveCollector:
         self.max_episodes = max_episodes
         self.terminal = terminal
         self.out = out
+        self.driver = driver  # a HandDriver: hand tracking instead of the keyboard target
+        self.autostart = driver is not None and not driver.live  # recorded source: record it, start to end
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
         self.held = HeldKeys()
         self.status = Status(episode=writer.n_episodes, seed=first_seed)
@@ -81,6 +84,8 @@ class LiveCollector:
         self._reset_scene(first_seed)
         if port is not None:
             self._start_browser(host, port)
+        if self.autostart:
+            self._handle("start")
 
     # ---- scene and lifecycle ----------------------------------------------------------------------------------
     def _reset_scene(self, seed: int) -> None:
@@ -90,6 +95,8 @@ class LiveCollector:
                                    tool_closed=self.task.tool_low.copy())
         self.status.seed = seed
         self.status.success = False
+        if self.driver is not None:
+            self.driver.reset()
 
     def handle(self, command: str) -> None:
         before = self.status.message
@@ -134,6 +141,8 @@ class LiveCollector:
             if st.recording:
                 self._handle("discard")
             st.quit = True
+        elif self.driver is not None and command == "toggle_tool":
+            self.key("space")
         else:
             self.target.command(command)
 
@@ -167,11 +176,19 @@ class LiveCollector:
             st.quit = True
         else:
             self._reset_scene(st.seed + 1)
+            if self.autostart and not self.driver.exhausted:
+                self._handle("start")
 
     # ---- input -------------------------------------------------------------------------------------------------
     def key(self, name: str, nudge: bool = False) -> None:
         """A key press from any input. A motion key's first press moves one step, its auto-repeats hold it;
         ``nudge`` (an on-screen button) always moves one step."""
+        if self.driver is not None and name in ("space", *MOTION_KEYS):
+            if name == "space":  # the clutch: hold the robot while the operator repositions
+                engaged = self.driver.clutch()
+                self.status.message = "clutch engaged: the robot follows the hand" if engaged else \
+                    "clutch released: the robot holds; move freely, press space to re-engage"
+            return
         if name in MOTION_KEYS:
             with self._lock:
                 if nudge or self.held.press(name):
@@ -196,9 +213,18 @@ class LiveCollector:
         if self.status.quit:
             return
         dt = 1.0 / self.task.config.control_hz
-        with self._lock:
-            self.target.integrate(self.held.held(), dt)
-            action = self.task.pose_action(self.target.position, self.target.rotation, self.target.tool)
+        if self.driver is not None:
+            action = self.driver.action()
+            if self.driver.exhausted and self.autostart:
+                if self.status.recording:
+                    self.status.success = self.status.success or bool(self.task.is_success())
+                    self._save(auto=True)
+                self.status.quit = True
+                return
+        else:
+            with self._lock:
+                self.target.integrate(self.held.held(), dt)
+                action = self.task.pose_action(self.target.position, self.target.rotation, self.target.tool)
         if self.status.recording:
             t = time.time()
             self.buffer.add(self.obs, action, t)

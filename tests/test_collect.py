@@ -130,8 +130,16 @@ def test_bad_input_gives_one_clear_error(tmp_path):
         r = run(*args, "--out", str(tmp_path / "x.zarr"))
         assert r.returncode == 1, (args, r.stderr)
         assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
-    r = run("--robot", "allegro", "--out", str(tmp_path / "y.zarr"))
-    assert r.returncode == 2 and "hand-tracking source is not available yet" in r.stderr
+    hand_cases = [
+        (["--robot", "gripper", "--source", "hand"], "drives a robot hand"),
+        (["--robot", "allegro", "--hand-source", "kinect:0"], "unknown hand source 'kinect:0'"),
+        (["--robot", "allegro", "--hand-source", f"file:{tmp_path / 'none.npz'}"], "does not exist"),
+        (["--robot", "allegro", "--source", "scripted", "--hand-source", "webcam:0"], "needs --source hand"),
+    ]
+    for args, msg in hand_cases:
+        r = run(*args, "--no-browser", "--out", str(tmp_path / "y.zarr"))
+        assert r.returncode == 1 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert not (tmp_path / "y.zarr").exists()  # refused before anything was created
     (tmp_path / "notzarr").mkdir()
     (tmp_path / "notzarr" / "file.txt").write_text("hello")
     r = run("--source", "scripted", "--episodes", "1", "--out", str(tmp_path / "notzarr"))
@@ -238,3 +246,44 @@ def test_browser_hotkeys_and_buttons_through_headless_chromium(tmp_path):
     assert proc.returncode == 0, stdout
     state = open_dataset(out).episode(0)["state"]
     assert state[-1, 1] - state[0, 1] > 0.04
+
+
+def _landmark_file(path: Path, frames: int = 60) -> np.ndarray:
+    """A synthetic operator: fingers closing smoothly, the wrist moving 6 cm toward the camera. Returns the poses."""
+    from collect.robots.allegro import hand_xml
+    from retarget import HandRetargeter, save_landmarks
+    from tests.hand_helpers import frames_from_poses
+
+    hand = HandRetargeter(hand_xml())
+    s = np.linspace(0, 1, frames)[:, None]
+    open_q = np.clip(np.array([0.0, 0.1, 0.1, 0.1] * 3 + [0.6, 0.2, 0.2, 0.2]), hand.lower, hand.upper)
+    closed_q = np.clip(np.array([0.0, 0.9, 0.8, 0.6] * 3 + [1.2, 0.6, 0.6, 0.5]), hand.lower, hand.upper)
+    poses = open_q + s * (closed_q - open_q)
+    wrist = np.array([[0.0, 0.0, 0.6]]) - s * np.array([[0.0, 0.0, 0.06]])
+    save_landmarks(path, frames_from_poses(hand, poses, wrist_path=wrist))
+    return poses
+
+
+def test_hand_source_from_a_landmark_file_drives_the_allegro(tmp_path):
+    poses = _landmark_file(tmp_path / "hand.npz")
+    datasets = []
+    for k in range(2):  # a recorded source is deterministic
+        out = tmp_path / f"hand{k}.zarr"
+        r = run("--robot", "allegro", "--hand-source", f"file:{tmp_path / 'hand.npz'}", "--no-browser",
+                "--keep-failures", "--retarget", "vector", "--out", str(out))
+        assert r.returncode == 0, r.stderr
+        assert "retargeted 60 hand frames" in r.stdout
+        assert validate(str(out)) == []
+        datasets.append(open_dataset(out))
+    ds = datasets[0]
+    assert ds.n_episodes == 1 and ds.episodes()[0].source == "hand"
+    arrays = ds.load(["action", "state"])
+    a, st = arrays["action"], arrays["state"]
+    assert 18 <= len(a) <= 21  # 2 s of source at 10 Hz
+    np.testing.assert_array_equal(a, datasets[1].load(["action"])["action"])
+    assert st[-1, 0] - st[0, 0] == pytest.approx(0.06, abs=0.01)  # the wrist's 6 cm toward the camera: forward
+    assert np.abs(st[-1, 1:3] - st[0, 1:3]).max() < 0.01
+    # the hand's joints follow the operator's fingers (the targets up to the filter's lag; measured ones within
+    # what gravity and the position servos allow)
+    assert np.abs(a[-1, 6:] - poses[-1]).mean() < 0.1
+    assert np.abs(st[-1, 6:] - poses[-1]).mean() < 0.2
