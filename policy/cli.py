@@ -65,6 +65,9 @@ def train_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     ap.add_argument("--tensorboard", action="store_true")
     ap.add_argument("--wandb", action="store_true")
+    ap.add_argument("--augment-shift", type=float, default=0.0, metavar="M",
+                    help="translate each training window's scene by a random x/y offset up to M metres "
+                         "(points, end-effector state and actions together; 0 = the official recipe)")
     ap.add_argument("--threads", type=int, help="CPU threads for torch (default: all cores)")
     args = ap.parse_args(argv)
     if args.threads:
@@ -75,7 +78,7 @@ def train_main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(epochs=args.epochs, target_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                       seed=args.seed, device=args.device, checkpoint_every=args.checkpoint_every,
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes, tensorboard=args.tensorboard,
-                      wandb=args.wandb)
+                      wandb=args.wandb, augment_shift=args.augment_shift)
     policy_cfg = {"variant": args.variant, "horizon": args.horizon, "n_obs_steps": args.n_obs_steps,
                   "n_action_steps": args.n_action_steps, "scheduler": args.scheduler,
                   "num_inference_steps": args.inference_steps}

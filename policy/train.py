@@ -56,6 +56,7 @@ class TrainConfig:
     eval_episodes: int = 10
     log_every: int = 10  # optimizer steps
     state_min_range: float = 0.1  # normalizer floor for agent_pos channels (0 = the official behaviour)
+    augment_shift: float = 0.0  # metres: random x/y translation of each training window (0 = the official recipe)
     tensorboard: bool = False
     wandb: bool = False
 
@@ -147,7 +148,7 @@ def dataset_layout(ds: Dataset) -> dict[str, Any]:
 class TrainingData:
     """The dataset's arrays in memory (on the training device when they fit) and DP3's window index."""
 
-    def __init__(self, ds: Dataset, cfg: PolicyConfig, device: torch.device) -> None:
+    def __init__(self, ds: Dataset, cfg: PolicyConfig, device: torch.device, shift: float = 0.0) -> None:
         for key in ("point_cloud", "state", "action"):
             if key not in ds.keys:
                 raise TrainingError(f"{ds.path}: no data/{key}; DP3 needs point_cloud, state and action")
@@ -166,17 +167,59 @@ class TrainingData:
         self.horizon, self.n_obs = cfg.horizon, cfg.n_obs_steps
         self.device = device
         self.tensors = {k: torch.from_numpy(v).to(device) for k, v in self.arrays.items()}
+        self.shift = float(shift)
+        self.shift_channels = self._shift_channels(ds) if self.shift > 0 else {}
+
+    @staticmethod
+    def _shift_channels(ds: Dataset) -> dict[str, list[int]]:
+        """Which channels hold world x/y, per key, for translation augmentation (refused when unknown)."""
+        names = {"agent_pos": list(ds.attrs.get("state_names") or []),
+                 "action": list(ds.attrs.get("action_names") or [])}
+        out = {"point_cloud": [0, 1]}
+        for key, n in names.items():
+            if key == "action" and ds.attrs.get("action_mode", "absolute") != "absolute":
+                continue  # delta actions do not change under a translation of the scene
+            if "ee_x" not in n or "ee_y" not in n:
+                raise TrainingError(f"{ds.path}: --augment-shift needs end-effector channels ee_x/ee_y in the "
+                                    f"{'state' if key == 'agent_pos' else 'action'} names ({n}); train without it")
+            out[key] = [n.index("ee_x"), n.index("ee_y")]
+        return out
+
+    def normalizer_data(self) -> dict[str, np.ndarray]:
+        """The arrays the normalizer is fitted on: widened by ±shift on the translated channels."""
+        if not self.shift:
+            return self.arrays
+        out = {}
+        for key, a in self.arrays.items():
+            flat = a.reshape(-1, a.shape[-1])
+            lo, hi = flat.min(0).copy(), flat.max(0).copy()
+            for c in self.shift_channels.get(key, []):
+                lo[c] -= self.shift
+                hi[c] += self.shift
+            out[key] = np.concatenate([flat, lo[None], hi[None]])
+        return out
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def batch(self, windows: np.ndarray) -> dict[str, torch.Tensor]:
+    def batch(self, windows: np.ndarray, rng: np.random.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Windows as tensors; with ``shift`` set, each window's scene is translated in x/y by a random offset
+        (points, end-effector state and absolute end-effector actions alike), drawn from ``rng``."""
         b0, b1, s0 = (self.index[windows, i][:, None] for i in range(3))
         frames = np.clip(b0 + np.arange(self.horizon)[None] - s0, b0, b1 - 1)
         idx = torch.from_numpy(frames).to(self.device)
         obs_idx = idx[:, : self.n_obs]
-        return {"point_cloud": self.tensors["point_cloud"][obs_idx], "agent_pos": self.tensors["agent_pos"][obs_idx],
-                "action": self.tensors["action"][idx]}
+        out = {"point_cloud": self.tensors["point_cloud"][obs_idx], "agent_pos": self.tensors["agent_pos"][obs_idx],
+               "action": self.tensors["action"][idx]}
+        if self.shift and rng is not None:
+            d = torch.from_numpy(rng.uniform(-self.shift, self.shift, (len(windows), 2)).astype(np.float32))
+            d = d.to(self.device)
+            for key, ch in self.shift_channels.items():
+                x = out[key].clone()
+                view = d.view(len(windows), *([1] * (x.dim() - 2)), 2)
+                x[..., ch] += view
+                out[key] = x
+        return out
 
 
 # ---- logging ----------------------------------------------------------------------------------------------
@@ -344,9 +387,9 @@ def train(
         raise TrainingError(str(exc)) from exc
     torch.manual_seed(cfg.seed)
     policy = DP3Policy(pconf).to(device)
-    data = TrainingData(ds, pconf, device)
+    data = TrainingData(ds, pconf, device, shift=cfg.augment_shift)
     if not start:
-        policy.normalizer.fit({k: v for k, v in data.arrays.items()},
+        policy.normalizer.fit(data.normalizer_data(),
                               min_range={"agent_pos": cfg.state_min_range})
     steps_per_epoch = max(1, math.ceil(len(data) / (cfg.batch_size * world)))
     epochs = cfg.epochs or max(1, math.ceil(cfg.target_steps / steps_per_epoch))
@@ -415,7 +458,8 @@ def train(
             windows = shard[b * cfg.batch_size : (b + 1) * cfg.batch_size]
             if len(windows) == 0:
                 continue
-            loss = model(data.batch(windows), gen)
+            aug = np.random.default_rng([cfg.seed, epoch, b, rank]) if data.shift else None
+            loss = model(data.batch(windows, aug), gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
