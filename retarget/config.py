@@ -52,11 +52,14 @@ class RetargetConfig:
 
     Fingers: ``method`` "dexpilot" (wrist→tip vectors plus thumb–finger and finger–finger vectors whose references
     collapse when the human pinches, so robot pinches close), "vector" (wrist→tip vectors only) or "position"
-    (the plain baseline: one stock mink FrameTask per fingertip, no temporal term, velocity limit or filter).
+    (the plain baseline: one stock mink FrameTask per fingertip, no temporal term, velocity limit or filter);
+    the first two also steer wrist→distal-joint vectors at ``joint_weight`` so each finger bends like the human's.
     Human vectors are multiplied by ``scale`` (an Allegro hand is ~1.6× a human hand; `calibrate_scale` fits it to
-    an operator). Each frame runs ``iterations`` damped Gauss–Newton steps from the previous solution
-    (``first_iterations`` on the first frame), with joint limits, a per-frame velocity bound and a pull of
-    ``temporal_cost`` toward the previous frame; the output passes a first-order low-pass filter
+    an operator). Each frame runs up to ``iterations`` damped Gauss–Newton steps from the previous solution
+    (``first_iterations`` on the first frame; fewer once a step moves no joint by more than ``step_tol``), with joint limits, a per-frame velocity bound and a pull of
+    ``temporal_cost`` toward the previous frame; residuals beyond ``huber_delta`` count linearly (a Huber loss, as
+    dex-retargeting's, by reweighting each frame), so unreachable wrist vectors do not drown the pinch terms; the
+    output passes a first-order low-pass filter
     ``y ← y + low_pass·(q − y)`` (1 = off).
 
     Arm: the wrist's motion since the clutch engaged, rotated by ``operator_to_robot`` and multiplied by
@@ -70,9 +73,10 @@ class RetargetConfig:
     step_tol: float = 2e-3  # rad: stop iterating once a step moves no joint more than this
     first_iterations: int = 30
     lm_damping: float = 1.0
+    huber_delta: float | None = 0.03  # m: Huber loss on vector residuals (reweighted once per frame); None = L2
     damping: float = 1e-4
     temporal_cost: float = 2e-3
-    velocity_limit: float | None = 2 * np.pi  # rad/s per hand joint
+    velocity_limit: float | None = 12.0  # rad/s per hand joint (≈0.4 rad per frame at 30 frames/s)
     low_pass: float = 0.6
     solver: str = "daqp"
     project_dist: float = 0.03

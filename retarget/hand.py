@@ -137,6 +137,9 @@ class HandRetargeter:
                 task.set_target(target)
         else:
             self.vector.set_targets(ref)
+            if cfg.huber_delta:  # Huber loss by reweighting: residuals beyond δ pull linearly, not quadratically
+                r = np.linalg.norm(self.vector.vectors(self.configuration) - ref, axis=1)
+                w = w * np.minimum(1.0, cfg.huber_delta / np.maximum(r, 1e-12))
             self.vector.set_weights(w)
             self.temporal.set_target(self.configuration.q)
         first = not self.started
