@@ -65,9 +65,10 @@ def train_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     ap.add_argument("--tensorboard", action="store_true")
     ap.add_argument("--wandb", action="store_true")
-    ap.add_argument("--augment-shift", type=float, default=0.0, metavar="M",
-                    help="translate each training window's scene by a random x/y offset up to M metres "
-                         "(points, end-effector state and actions together; 0 = the official recipe)")
+    ap.add_argument("--augment-shift", type=float, default=None, metavar="M",
+                    help="translate each training window's scene by a random x/y offset up to M metres (points, "
+                         "end-effector state and actions together). Default: 0.05 when the dataset's state and "
+                         "action name ee_x/ee_y, else 0; 0 = the official recipe")
     ap.add_argument("--threads", type=int, help="CPU threads for torch (default: all cores)")
     args = ap.parse_args(argv)
     if args.threads:

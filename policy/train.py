@@ -3,7 +3,10 @@
 Everything the model needs is read from the dataset: shapes, state/action layouts, point count, crop and camera
 (stored in the checkpoint so deployment processes clouds the same way). Recipe (the paper's): AdamW lr 1e-4,
 betas (0.95, 0.999), weight decay 1e-6, cosine schedule with 500 warm-up steps stepped per batch, EMA with power
-0.75 (max 0.9999) whose weights are evaluated and deployed, batch 128, MSE on x0.
+0.75 (max 0.9999) whose weights are evaluated and deployed, batch 128, MSE on x0. One addition, on by default
+and off with ``augment_shift=0``: each training window is translated in x/y by a random offset of up to 5 cm (its
+points, its TCP state and its absolute TCP actions alike), which teaches the policy that moving the object moves the
+grasp; with 10 demonstrations it is what generalizes to unseen object positions (bench/RESULTS.md).
 
 Batches are gathered straight from in-memory arrays with DP3's window semantics (edge padding, To − 1 frames before
 and Ta − 1 after each episode), loading only the To observation frames the encoder uses. The shuffling order is a
@@ -20,7 +23,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +36,8 @@ from dataset.windows import window_index
 from policy.dp3 import DP3Policy, PolicyConfig
 
 CHECKPOINT_FORMAT = "dp3-toolkit/checkpoint-1"
+#: The default translation augmentation (m): 10 lift demos went from 40 % to 95 % success with it (bench/RESULTS.md).
+AUTO_SHIFT = 0.05
 
 
 class TrainingError(Exception):
@@ -56,7 +61,9 @@ class TrainConfig:
     eval_episodes: int = 10
     log_every: int = 10  # optimizer steps
     state_min_range: float = 0.1  # normalizer floor for agent_pos channels (0 = the official behaviour)
-    augment_shift: float = 0.0  # metres: random x/y translation of each training window (0 = the official recipe)
+    # metres: random x/y translation of each training window; None = 0.05 when the state and action carry the TCP's
+    # ee_x/ee_y (else 0); 0 = the official recipe
+    augment_shift: float | None = None
     tensorboard: bool = False
     wandb: bool = False
 
@@ -148,7 +155,7 @@ def dataset_layout(ds: Dataset) -> dict[str, Any]:
 class TrainingData:
     """The dataset's arrays in memory (on the training device when they fit) and DP3's window index."""
 
-    def __init__(self, ds: Dataset, cfg: PolicyConfig, device: torch.device, shift: float = 0.0) -> None:
+    def __init__(self, ds: Dataset, cfg: PolicyConfig, device: torch.device, shift: float | None = 0.0) -> None:
         for key in ("point_cloud", "state", "action"):
             if key not in ds.keys:
                 raise TrainingError(f"{ds.path}: no data/{key}; DP3 needs point_cloud, state and action")
@@ -167,8 +174,15 @@ class TrainingData:
         self.horizon, self.n_obs = cfg.horizon, cfg.n_obs_steps
         self.device = device
         self.tensors = {k: torch.from_numpy(v).to(device) for k, v in self.arrays.items()}
-        self.shift = float(shift)
-        self.shift_channels = self._shift_channels(ds) if self.shift > 0 else {}
+        if shift is None:  # automatic: translate when the layout says where x and y are
+            try:
+                self.shift_channels = self._shift_channels(ds)
+                self.shift = AUTO_SHIFT
+            except TrainingError:
+                self.shift_channels, self.shift = {}, 0.0
+        else:
+            self.shift = float(shift)
+            self.shift_channels = self._shift_channels(ds) if self.shift > 0 else {}
 
     @staticmethod
     def _shift_channels(ds: Dataset) -> dict[str, list[int]]:
@@ -388,6 +402,7 @@ def train(
     torch.manual_seed(cfg.seed)
     policy = DP3Policy(pconf).to(device)
     data = TrainingData(ds, pconf, device, shift=cfg.augment_shift)
+    cfg = replace(cfg, augment_shift=data.shift)  # the resolved value goes into config.json and the checkpoint
     if not start:
         policy.normalizer.fit(data.normalizer_data(),
                               min_range={"agent_pos": cfg.state_min_range})

@@ -168,3 +168,37 @@ def test_ddp_with_two_cpu_processes(lift, tmp_path):
     assert cfg["world_size"] == 2
     ck = load_checkpoint(run / "latest.pt")
     assert ck["step"] > 0 and ck["step"] == cfg["train"]["total_steps"]
+
+
+def test_translation_augmentation_moves_points_state_and_actions_together(lift, tmp_path):
+    from policy.dp3 import PolicyConfig
+    from policy.train import AUTO_SHIFT, TrainingData
+    from tests.helpers import META, episode
+
+    ds = open_dataset(lift)
+    pc = PolicyConfig(state_dim=7, action_dim=7, num_points=128)
+    plain = TrainingData(ds, pc, torch.device("cpu"), shift=0.0)
+    auto = TrainingData(ds, pc, torch.device("cpu"), shift=None)
+    assert auto.shift == AUTO_SHIFT and auto.shift_channels == {"point_cloud": [0, 1], "agent_pos": [0, 1],
+                                                                "action": [0, 1]}
+    windows = np.arange(0, 40, 3)
+    a = plain.batch(windows)
+    b = auto.batch(windows, np.random.default_rng(0))
+    d = b["point_cloud"][:, 0, 0, :2] - a["point_cloud"][:, 0, 0, :2]  # each window's offset
+    assert d.abs().max() <= AUTO_SHIFT and d.abs().max() > 0.01 and len(set(d[:, 0].tolist())) == len(windows)
+    for key in ("point_cloud", "agent_pos", "action"):
+        diff = b[key] - a[key]
+        assert torch.allclose(diff[..., :2], d.view(-1, *([1] * (diff.dim() - 2)), 2).expand_as(diff[..., :2]),
+                              atol=1e-6), key
+        assert torch.equal(diff[..., 2:], torch.zeros_like(diff[..., 2:])), key  # z, rotation, gripper untouched
+    fit = auto.normalizer_data()["action"]
+    assert fit[:, 0].min() == pytest.approx(plain.arrays["action"][:, 0].min() - AUTO_SHIFT)
+    # a layout without end-effector channels: automatic means off, an explicit shift is refused
+    other = tmp_path / "other.zarr"
+    w = DatasetWriter.create(other, META)
+    w.add_episode(episode(0), seed=0)
+    ods = open_dataset(other)
+    opc = PolicyConfig(state_dim=7, action_dim=7, num_points=64)
+    assert TrainingData(ods, opc, torch.device("cpu"), shift=None).shift == 0.0
+    with pytest.raises(TrainingError, match="ee_x/ee_y"):
+        TrainingData(ods, opc, torch.device("cpu"), shift=0.05)
