@@ -291,15 +291,22 @@ class LiveCollector:
                                ("Re-record last (Z)", "rerecord"), ("Reset scene (P)", "reset"), ("Quit", "quit")):
                 b = gui.add_button(label)
                 b.on_click(lambda _e, c=cmd: self.events.put(("command", c)))
-        with gui.add_folder("Gripper / hand"):
-            gui.add_button("Toggle (space)").on_click(lambda _e: self.events.put(("command", "toggle_tool")))
-        with gui.add_folder("Move (hold keys or click)"):
-            for key, label in (("i", "+x (I)"), ("k", "-x (K)"), ("j", "+y (J)"), ("l", "-y (L)"),
-                               ("u", "up (U)"), ("o", "down (O)")):
-                gui.add_button(label).on_click(lambda _e, k=key: self.key(k, nudge=True))
+        if self.driver is not None:
+            with gui.add_folder("Hand tracking"):
+                gui.add_button("Clutch (space)").on_click(lambda _e: self.key("space"))
+        else:
+            with gui.add_folder("Gripper / hand"):
+                gui.add_button("Toggle (space)").on_click(lambda _e: self.events.put(("command", "toggle_tool")))
+            with gui.add_folder("Move (hold keys or click)"):
+                for key, label in (("i", "+x (I)"), ("k", "-x (K)"), ("j", "+y (J)"), ("l", "-y (L)"),
+                                   ("u", "up (U)"), ("o", "down (O)")):
+                    gui.add_button(label).on_click(lambda _e, k=key: self.key(k, nudge=True))
         self.depth_img = gui.add_image(np.zeros((self.task.config.camera.height, self.task.config.camera.width, 3),
                                                 np.uint8), label="depth", format="png")
-        gui.add_markdown("**Keys** (browser and terminal)\n\n" + "\n".join(f"- `{k}` {v}" for k, v in KEY_HELP))
+        keys = KEY_HELP if self.driver is None else [("space", "clutch: hold the robot / re-anchor"),
+                                                      *[(k, v) for k, v in KEY_HELP if k in ("B", "Enter", "X", "Z", "P",
+                                                                                              "Esc")]]
+        gui.add_markdown("**Keys** (browser and terminal)\n\n" + "\n".join(f"- `{k}` {v}" for k, v in keys))
         for hotkey, name in BROWSER_HOTKEYS.items():
             cmd = gui.add_command(f"key {name}", hotkey=hotkey)
             cmd.on_trigger(lambda _e, n=name: self.key(n))
@@ -313,6 +320,10 @@ class LiveCollector:
         self.status_md.content = (f"**{self.task.name}** · {self.task.robot.name} · {state}  \n"
                                   f"episode {st.episode} · length {st.length} · saved {st.saved} · seed {st.seed}  \n"
                                   f"{st.message}")
+        if self.driver is not None:
+            st_hand = ("hand tracked" if self.driver.tracked else "**hand lost: holding**") + \
+                (" · clutch engaged" if self.driver.engaged else " · **clutch released**")
+            self.status_md.content += f"  \n{st_hand} · {self.driver.frames_used} frames"
         self.success_md.content = "**task success: yes**" if st.success else "task success: not yet"
         if "point_cloud" in self.obs:
             self.cloud.update(self.obs["point_cloud"])

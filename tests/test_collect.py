@@ -287,3 +287,38 @@ def test_hand_source_from_a_landmark_file_drives_the_allegro(tmp_path):
     # what gravity and the position servos allow)
     assert np.abs(a[-1, 6:] - poses[-1]).mean() < 0.1
     assert np.abs(st[-1, 6:] - poses[-1]).mean() < 0.2
+
+
+def test_hand_driver_live_path_clutch_and_browser_status(tmp_path):
+    """A live source (read on a thread) through LiveCollector with its browser view: status, clutch, holding."""
+    from collect.hand_teleop import HandDriver
+    from collect.live import LiveCollector
+    from collect.recording import dataset_metadata
+    from collect.tasks import make_task
+    from collect.tasks.base import TaskConfig
+    from dataset.store import DatasetWriter
+    from retarget import LandmarkFile
+
+    _landmark_file(tmp_path / "hand.npz", frames=30)
+    source = LandmarkFile(tmp_path / "hand.npz")
+    source.live = True  # exercise the live path: frames are consumed as they arrive
+    task = make_task("hand_lift", "allegro", TaskConfig(num_points=256))
+    driver = HandDriver(task, source)
+    writer = DatasetWriter.create(tmp_path / "live.zarr", dataset_metadata(task))
+    lc = LiveCollector(task, writer, None, source="hand", port=0, driver=driver, out=lambda _m: None)
+    try:
+        assert not lc.autostart
+        deadline = time.time() + 10
+        while driver.frames_used < 30 and time.time() < deadline:
+            lc.tick()
+        assert driver.frames_used == 30 and driver.tracked
+        assert "hand tracked" in lc.status_md.content and "clutch engaged" in lc.status_md.content
+        lc.key("space")  # clutch released: the robot holds
+        lc.tick()
+        assert not driver.engaged and "clutch released" in lc.status_md.content
+        lc.key("i")  # keyboard motion keys do nothing with a hand source
+        a = driver.action()
+        np.testing.assert_allclose(a, driver.action())
+    finally:
+        lc.server.stop()
+        driver.close()
