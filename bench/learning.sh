@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Success of Simple DP3 with 10 scripted demos per built-in task: collect → dp3-train (1500 steps) → dp3-eval on 20
+# unseen scenes (seeds 1000–1019). Usage: bash bench/learning.sh [OUT_DIR] [task:robot ...]
+# Extra dp3-train options go in DP3_TRAIN_ARGS (e.g. "--augment-shift 0" for the official recipe, "--seed 1").
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out="${1:-/tmp/dp3-learning}"; shift || true
+tasks=("$@"); ((${#tasks[@]})) || tasks=(lift:gripper pour:gripper hand_lift:allegro drill:allegro)
+bin=.venv/bin
+for t in "${tasks[@]}"; do
+  task=${t%%:*}; robot=${t##*:}; d="$out/$task"
+  rm -rf "$d"; mkdir -p "$d"
+  "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes 10 --num-points 512 \
+    --out "$d/data.zarr" --no-mcap > "$d/log" 2>&1
+  start=$(date +%s)
+  # shellcheck disable=SC2086
+  "$bin/dp3-train" "$d/data.zarr" --out "$d/run" --steps 1500 --eval-episodes 0 ${DP3_TRAIN_ARGS:-} >> "$d/log" 2>&1
+  wall=$(($(date +%s) - start))
+  "$bin/dp3-eval" "$d/run/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$d/eval.json" >> "$d/log" 2>&1
+  echo "| $task | $robot | $(tail -1 "$d/log" | sed 's/.*: //') | ${wall} s |"
+done
