@@ -132,3 +132,21 @@ def test_mediapipe_on_the_shared_video(shared, tmp_path):
     m = evaluate(hand, frames)
     assert m.limit_violations == 0
     assert m.vector_error_mm_mean < 80
+
+
+def test_dp3_retarget_cli(tmp_path, hand):
+    from collect.robots.allegro import hand_xml as xml
+
+    lm = synthetic_landmarks(hand, hand.q)
+    save_landmarks(tmp_path / "in.npz", [HandFrame(k / 30, lm) for k in range(10)])
+    (tmp_path / "hand.xml").write_text(xml())
+    exe = [sys.executable, "-m", "retarget.cli"]
+    r = subprocess.run([*exe, "track", f"file:{tmp_path / 'in.npz'}", "--out", str(tmp_path / "out.npz")],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0 and "10 frames (10 tracked)" in r.stdout, r.stderr
+    r = subprocess.run([*exe, "eval", f"file:{tmp_path / 'out.npz'}", "--model", str(tmp_path / "hand.xml"),
+                        "--json", str(tmp_path / "m.json")], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "limit_violations         0" in r.stdout and (tmp_path / "m.json").is_file()
+    r = subprocess.run([*exe, "eval", "kinect:0", "--model", "x.xml"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 1 and "unknown hand source 'kinect:0'" in r.stderr and "Traceback" not in r.stderr
