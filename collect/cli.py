@@ -157,8 +157,7 @@ def _hand_driver(args, task):
 
     try:
         source = open_source(args.hand_source or "webcam:0")
-        config = RetargetConfig(method=args.retarget, workspace_scale=args.workspace_scale,
-                                default_dt=1.0 / 30)
+        config = RetargetConfig(method=args.retarget, workspace_scale=args.workspace_scale)
         return HandDriver(task, source, config)
     except RetargetError as exc:
         raise ValueError(f"--hand-source {args.hand_source or 'webcam:0'}: {exc}") from exc

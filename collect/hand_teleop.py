@@ -56,8 +56,7 @@ class HandDriver:
 
     def reset(self) -> None:
         """Align the retargeter with the robot as the task now is (after a scene reset)."""
-        t = self.task
-        self.retargeter.reset(arm_q=t.data.qpos[t._arm_qadr].copy(), hand_q=t.data.qpos[t._tool_qadr].copy())
+        self.retargeter.reset(arm_q=self.task.arm_q(), hand_q=self.task.tool_q())
         self.retargeter.clutch(self.engaged)
         self._last = None
 
@@ -104,8 +103,7 @@ class HandDriver:
         out = out or self._last
         if out is None:
             pos, rot = self.task.tcp_pose()
-            tool = self.task.data.qpos[self.task._tool_qadr].copy()
-            return self.task.pose_action(pos, rot, tool)
+            return self.task.pose_action(pos, rot, self.task.tool_q())
         self._last = out
         self.tracked = out.tracked
         return self.task.pose_action(out.ee_position, out.ee_rotation, out.hand_q[self._tool_index])

@@ -230,11 +230,9 @@ class TrainingData:
         if self.shift and rng is not None:
             d = torch.from_numpy(rng.uniform(-self.shift, self.shift, (len(windows), 2)).astype(np.float32))
             d = d.to(self.device)
-            for key, ch in self.shift_channels.items():
-                x = out[key].clone()
-                view = d.view(len(windows), *([1] * (x.dim() - 2)), 2)
-                x[..., ch] += view
-                out[key] = x
+            for key, ch in self.shift_channels.items():  # gathered tensors are fresh copies: shift in place
+                x = out[key]
+                x[..., ch] += d.view(len(windows), *([1] * (x.dim() - 2)), 2)
         return out
 
 

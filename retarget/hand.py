@@ -35,6 +35,7 @@ class HandRetargeter:
         self.lower, self.upper = self.split.hand_range[:, 0], self.split.hand_range[:, 1]
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in self.joint_names])
         self.configuration = mink.Configuration(self.model)
+        self._fk_data = mujoco.MjData(self.model)
         self.hand_to_palm = np.asarray(hand.hand_to_palm, dtype=float)
         self.tips = list(hand.human_tips)
         n, m = len(hand.tip_sites), len(hand.joint_bodies)
@@ -162,19 +163,22 @@ class HandRetargeter:
 
     # ---- kinematics for metrics ----
 
-    def tip_vectors(self, q: np.ndarray) -> np.ndarray:
-        """Wrist → fingertip vectors (n_tips, 3) in the palm frame at hand joints ``q``."""
-        data = mujoco.MjData(self.model)
+    def forward(self, q: np.ndarray) -> mujoco.MjData:
+        """Kinematics of the hand model at hand joints ``q`` (a scratch MjData; the solver's state is untouched)."""
+        data = self._fk_data
         data.qpos[:] = self.model.qpos0
         data.qpos[self._qadr] = q
         mujoco.mj_kinematics(self.model, data)
+        return data
+
+    def tip_vectors(self, q: np.ndarray) -> np.ndarray:
+        """Wrist → fingertip vectors (n_tips, 3) in the palm frame at hand joints ``q``."""
+        data = self.forward(q)
         rot = data.body(self.names.palm).xmat.reshape(3, 3)
         w = data.site(self.names.wrist_site).xpos
         return np.stack([(data.site(s).xpos - w) @ rot for s in self.names.tip_sites])
 
     def tip_positions_world(self, q: np.ndarray) -> np.ndarray:
-        data = mujoco.MjData(self.model)
-        data.qpos[:] = self.model.qpos0
-        data.qpos[self._qadr] = q
-        mujoco.mj_kinematics(self.model, data)
+        """Fingertip positions (n_tips, 3) in the world at hand joints ``q``."""
+        data = self.forward(q)
         return np.stack([data.site(s).xpos.copy() for s in self.names.tip_sites])

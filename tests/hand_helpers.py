@@ -7,7 +7,6 @@ back. Landmarks that the retargeter does not use (pinky, knuckles) are filled in
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
 from retarget import HandFrame, HandRetargeter
@@ -15,10 +14,7 @@ from retarget import HandFrame, HandRetargeter
 
 def synthetic_landmarks(hand: HandRetargeter, q: np.ndarray, scale: float | None = None) -> np.ndarray:
     scale = scale or hand.config.scale
-    data = mujoco.MjData(hand.model)
-    data.qpos[:] = hand.model.qpos0
-    data.qpos[hand._qadr] = q
-    mujoco.mj_kinematics(hand.model, data)
+    data = hand.forward(q)
     rot = data.body(hand.names.palm).xmat.reshape(3, 3)
     w = data.site(hand.names.wrist_site).xpos
     lm = np.zeros((21, 3))

@@ -316,9 +316,11 @@ def test_hand_driver_live_path_clutch_and_browser_status(tmp_path):
         lc.key("space")  # clutch released: the robot holds
         lc.tick()
         assert not driver.engaged and "clutch released" in lc.status_md.content
+        before = lc.target.position.copy()
         lc.key("i")  # keyboard motion keys do nothing with a hand source
-        a = driver.action()
-        np.testing.assert_allclose(a, driver.action())
+        lc.key("i")
+        np.testing.assert_array_equal(lc.target.position, before)
+        assert not lc.held.held()
     finally:
         lc.server.stop()
         driver.close()

@@ -252,6 +252,14 @@ class Task(ABC):
         return pos, rotvec_to_matrix(rotvec) @ self.home_rotation, tool
 
     # ---- observation --------------------------------------------------------------------------------------------
+    def arm_q(self) -> np.ndarray:
+        """The arm's joint positions, in the robot's ``arm_joints`` order."""
+        return self.data.qpos[self._arm_qadr].copy()
+
+    def tool_q(self) -> np.ndarray:
+        """The tool's joint positions, in the robot's ``tool_joints`` order."""
+        return self.data.qpos[self._tool_qadr].copy()
+
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self.data.site_xpos[self._tcp].copy(), self.data.site_xmat[self._tcp].reshape(3, 3).copy()
 
