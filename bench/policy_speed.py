@@ -2,10 +2,13 @@
 step (batch 128), our optimized path against an eager fp32 baseline of our own model in the same run.
 
 Run: python bench/policy_speed.py [--variants simple_dp3 dp3] [--threads 2] [--repeats 20]
-The baseline is the same network with the short-sequence kernel trimming off, FiLM computed inside every UNet call
-and plain (per-parameter) AdamW/EMA loops — what the official implementation does. The optimized path trims kernels
-on length-1/2 sequences (exact), batches the FiLM projections of all 10 sampling steps into one call, and uses
-fused AdamW and foreach EMA updates. Outputs of the two paths are compared. Official figures on a 2-core CPU
+The baseline is the same network with the short-sequence kernel trimming off, FiLM computed inside every UNet call,
+the diffusers scheduler stepping in Python and plain (per-parameter) AdamW/EMA loops — what the official
+implementation does. The optimized inference is `predict_action` as shipped (`policy/sampler.py`: dense per-horizon
+matrices, cached FiLM, DDIM as per-step coefficients, traced for small models); the optimized training step trims
+kernels on length-1/2 sequences (exact), uses the winners-only max-pool backward, fused AdamW and foreach EMA.
+Inference is timed in alternating rounds (baseline, optimized, baseline, ...) and each round's ratio printed, since
+this machine's speed drifts. Outputs of the two paths are compared. Official figures on a 2-core CPU
 (`dp3-official.md` §11.3): Simple DP3 ≈ 49 ms per inference and ≈ 1.15 s per training step; DP3 ≈ 0.63 s.
 """
 
@@ -78,6 +81,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--train-repeats", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating baseline/optimized inference rounds")
     ap.add_argument("--skip-train", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -87,18 +91,25 @@ def main() -> None:
         g = torch.Generator().manual_seed(1)
         obs = {"point_cloud": torch.rand(1, 2, 512, 3, generator=g), "agent_pos": torch.randn(1, 2, 9, generator=g)}
         noise = torch.randn(1, 4, 4, generator=g)
-        model_module.set_short_sequence_kernels(False)
         reps = args.repeats if variant == "simple_dp3" else max(3, args.repeats // 4)
-        t_base = time_it(lambda: baseline_predict(pol, obs, noise), reps)
+        o_inf, o_train = official[variant]
+        model_module.set_short_sequence_kernels(False)
         ref = baseline_predict(pol, obs, noise)
         model_module.set_short_sequence_kernels(True)
-        t_fast = time_it(lambda: pol.predict_action(obs, noise=noise), reps)
         out = pol.predict_action(obs, noise=noise)["action_pred"]
         diff = float((out - ref).abs().max())
-        o_inf, o_train = official[variant]
-        print(f"{variant}: inference baseline {1e3 * t_base:.1f} ms, optimized {1e3 * t_fast:.1f} ms -> "
-              f"{t_base / t_fast:.2f}x (official ≈ {1e3 * o_inf:.0f} ms: {o_inf / t_fast:.1f}x); "
-              f"max |Δ action| {diff:.1e}")
+        ratios = []
+        for r in range(args.rounds):
+            model_module.set_short_sequence_kernels(False)
+            t_base = time_it(lambda: baseline_predict(pol, obs, noise), reps)
+            model_module.set_short_sequence_kernels(True)
+            t_fast = time_it(lambda: pol.predict_action(obs, noise=noise), reps)
+            ratios.append(t_base / t_fast)
+            print(f"{variant}: inference round {r + 1}: baseline {1e3 * t_base:.1f} ms, optimized "
+                  f"{1e3 * t_fast:.2f} ms -> {t_base / t_fast:.2f}x (official ≈ {1e3 * o_inf:.0f} ms: "
+                  f"{o_inf / t_fast:.1f}x)")
+        print(f"{variant}: inference {min(ratios):.2f}-{max(ratios):.2f}x (median {np.median(ratios):.2f}x) over "
+              f"{args.rounds} rounds; max |Δ action| {diff:.1e}")
         if args.skip_train or (variant == "dp3" and args.train_repeats < 2):
             continue
         batch = {"point_cloud": torch.rand(128, 2, 512, 3, generator=g), "agent_pos": torch.randn(128, 2, 9, generator=g),

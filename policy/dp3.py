@@ -100,12 +100,17 @@ class DP3Policy(nn.Module):
             {"action": config.action_dim, "agent_pos": config.state_dim, "point_cloud": 3})
         self.noise_scheduler = make_scheduler(config.scheduler, config.num_train_timesteps)
         self._ac = torch.as_tensor(self.noise_scheduler.alphas_cumprod, dtype=torch.float32)
-        #: Run sampling through a traced, frozen and inference-optimised copy of the UNet (fixed batch size and
-        #: horizon, re-built whenever the weights change). Same outputs to ~1e-6. It removes per-op Python
-        #: overhead, which dominates small models on a CPU (Simple DP3); DP3's 255 M weights are bound by memory
-        #: traffic instead, where the frozen copy only costs memory, so it is on for models under 50 M parameters.
-        self.jit_inference = sum(p.numel() for p in self.model.parameters()) < 50_000_000
-        self._jit_cache: dict[tuple, torch.jit.ScriptModule] = {}
+        #: Sample DDIM through `policy.sampler.FlatSampler` (dense per-horizon matrices, rebuilt whenever the
+        #: weights change; same outputs to ~1e-6). For models under 50 M parameters on a CPU the whole
+        #: prediction is also traced by TorchScript, which removes per-op Python overhead (it dominates Simple DP3
+        #: at batch 1); DP3 is bound by weight traffic instead. The flat copy of DP3's live weights takes ~360 MB.
+        self.fast_sampling = True
+        self._fast: dict[tuple, object] = {}
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_fast"] = {}  # built predictors (possibly TorchScript) are a cache: never copied or pickled
+        return state
 
     @property
     def device(self) -> torch.device:
@@ -150,61 +155,77 @@ class DP3Policy(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Raw observations (B, To, N, C) / (B, To, Ds) → ``action`` (B, Ta, Da) and ``action_pred`` (B, H, Da)."""
         cfg = self.config
-        cond = self.encode(obs["point_cloud"], obs["agent_pos"])
+        pc, st = obs["point_cloud"], obs["agent_pos"]
+        shape = (pc.shape[0], cfg.horizon, cfg.action_dim)
+        dev, dtype = self.device, self.normalizer.params_dict["action"]["scale"].dtype
+        x = noise.to(dev, dtype) if noise is not None else torch.randn(shape, device=dev, generator=generator)
+        pc, st = pc.to(dev, dtype), st.to(dev, dtype)
+        fast = self._fast_predict(pc, st, x)
+        action_pred = fast(pc, st, x) if fast is not None else self._sample(pc, st, x, generator)
+        start = cfg.n_obs_steps - 1
+        return {"action": action_pred[:, start : start + cfg.n_action_steps], "action_pred": action_pred}
+
+    def _sample(self, pc: torch.Tensor, st: torch.Tensor, x: torch.Tensor, generator) -> torch.Tensor:
+        """The module-by-module sampling loop with the diffusers scheduler (any scheduler, any horizon)."""
+        cond = self.encode(pc, st)
         b = cond.shape[0]
-        shape = (b, cfg.horizon, cfg.action_dim)
-        x = noise.to(cond) if noise is not None else torch.randn(shape, device=cond.device, generator=generator)
         sched = self.noise_scheduler
-        sched.set_timesteps(cfg.num_inference_steps)
+        sched.set_timesteps(self.config.num_inference_steps)
         steps = [int(t) for t in sched.timesteps]
         # The FiLM scale/bias of every block depends only on (step, condition): compute all steps in one batch.
         tt = torch.tensor(steps, device=cond.device).repeat_interleave(b)
         film_all = self.model.film_params(tt, cond.repeat(len(steps), 1))
-        unet = self._inference_unet(x, film_all, b)
         for k, t in enumerate(steps):
             film = [(s[k * b : (k + 1) * b], o[k * b : (k + 1) * b]) for s, o in film_all]
-            x0 = unet(x, film)
+            x0 = self.model(x, 0, film=film)
             x = sched.step(x0, t, x, generator=generator).prev_sample
-        action_pred = self.normalizer.unnormalize("action", x)
-        start = cfg.n_obs_steps - 1
-        return {"action": action_pred[:, start : start + cfg.n_action_steps], "action_pred": action_pred}
+        return self.normalizer.unnormalize("action", x)
+
+    def _fast_predict(self, pc: torch.Tensor, st: torch.Tensor, x: torch.Tensor):
+        """The flat DDIM predictor for these shapes (built or traced once per weights), or None where it does not
+        apply: another scheduler, a horizon over `sampler.MAX_HORIZON`, or the plain kernels switched off."""
+        from policy import model as model_module
+        from policy.sampler import MAX_HORIZON, FlatSampler
+
+        cfg = self.config
+        if not (self.fast_sampling and model_module.SHORT_SEQUENCE_KERNELS and cfg.scheduler == "ddim"
+                and cfg.horizon <= MAX_HORIZON):
+            return None
+        version = tuple((id(p), p._version) for p in self.parameters())
+        key = (tuple(pc.shape), tuple(st.shape), x.device, x.dtype)
+        hit = self._fast.get(key)
+        if hit is not None and hit[0] == version:
+            return hit[1]
+        sched = self.noise_scheduler
+        sched.set_timesteps(cfg.num_inference_steps)
+        try:
+            sampler = FlatSampler(self.model, sched, [int(t) for t in sched.timesteps], cfg.horizon, cfg.action_dim)
+        except ValueError:  # a layer or scheduler it does not cover: the module path serves
+            self.fast_sampling = False
+            return None
+        fn = _FlatPredict(self, sampler)
+        if x.device.type == "cpu" and sum(p.numel() for p in self.model.parameters()) < 50_000_000:
+            import warnings
+
+            with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+                warnings.simplefilter("ignore")
+                fn = torch.jit.trace(fn, (pc.clone(), st.clone(), x.clone()), check_trace=False)
+        self._fast = {k: v for k, v in self._fast.items() if v[0] == version}
+        self._fast[key] = (version, fn)
+        return fn
 
 
-class _UnetStep(nn.Module):
-    def __init__(self, unet: nn.Module) -> None:
+class _FlatPredict(nn.Module):
+    """Encoder → flat DDIM loop → unnormalized actions, as one callable (and one trace)."""
+
+    def __init__(self, policy: DP3Policy, sampler) -> None:
         super().__init__()
-        self.unet = unet
+        self.policy = policy
+        self.sampler = sampler
 
-    def forward(self, x: torch.Tensor, film: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
-        return self.unet(x, 0, film=film)
-
-
-def _inference_unet_impl(self: DP3Policy, x: torch.Tensor, film_all, b: int):
-    eager = lambda x_, f_: self.model(x_, 0, film=f_)  # noqa: E731
-    if not self.jit_inference or x.device.type != "cpu":
-        return eager
-    version = tuple(p._version for p in self.model.parameters())
-    key = (b, x.shape[1], x.dtype)
-    hit = self._jit_cache.get(key)
-    if hit is not None and hit[0] == version:
-        return hit[1]
-    import warnings
-
-    film = [(s[:b], o[:b]) for s, o in film_all]
-    try:
-        with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
-            warnings.simplefilter("ignore")
-            traced = torch.jit.trace(_UnetStep(self.model).eval(), (x.clone(), [(s.clone(), o.clone()) for s, o in
-                                                                              film]), check_trace=False)
-            fast = torch.jit.optimize_for_inference(traced)
-    except Exception:  # tracing is an optimisation only
-        self.jit_inference = False
-        return eager
-    self._jit_cache[key] = (version, fast)
-    return fast
-
-
-DP3Policy._inference_unet = _inference_unet_impl
+    def forward(self, point_cloud: torch.Tensor, agent_pos: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        cond = self.policy.encode(point_cloud, agent_pos)
+        return self.policy.normalizer.unnormalize("action", self.sampler(noise, cond))
 
 
 OFFICIAL_EXTRA_KEYS = ("_dummy_variable", "mask_generator._dummy_variable")
