@@ -69,6 +69,9 @@ def train_main(argv: list[str] | None = None) -> int:
                     help="translate each training window's scene by a random x/y offset up to M metres (points, "
                          "end-effector state and actions together). Default: 0.05 when the dataset's state and "
                          "action name ee_x/ee_y, else 0; 0 = the official recipe")
+    ap.add_argument("--precision", choices=("fp32", "bf16", "fp16"), default="fp32",
+                    help="mixed precision for forward and loss (weights, optimizer and EMA stay fp32; fp16 adds "
+                         "gradient scaling); for GPUs with tensor cores")
     ap.add_argument("--threads", type=int, help="CPU threads for torch (default: all cores)")
     args = ap.parse_args(argv)
     if args.threads:
@@ -79,7 +82,7 @@ def train_main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(epochs=args.epochs, target_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                       seed=args.seed, device=args.device, checkpoint_every=args.checkpoint_every,
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes, tensorboard=args.tensorboard,
-                      wandb=args.wandb, augment_shift=args.augment_shift)
+                      wandb=args.wandb, augment_shift=args.augment_shift, precision=args.precision)
     policy_cfg = {"variant": args.variant, "horizon": args.horizon, "n_obs_steps": args.n_obs_steps,
                   "n_action_steps": args.n_action_steps, "scheduler": args.scheduler,
                   "num_inference_steps": args.inference_steps}

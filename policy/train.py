@@ -42,6 +42,10 @@ CHECKPOINT_FORMAT = "dp3-toolkit/checkpoint-1"
 AUTO_SHIFT = 0.05
 
 
+#: --precision: the autocast dtype of forward and loss (None: plain fp32).
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
 class TrainingError(Exception):
     """A dataset, checkpoint or setting the trainer refuses, with the reason and the fix."""
 
@@ -66,6 +70,9 @@ class TrainConfig:
     # metres: random x/y translation of each training window; None = 0.05 when the state and action carry the TCP's
     # ee_x/ee_y (else 0); 0 = the official recipe
     augment_shift: float | None = None
+    # fp32 (the official recipe), bf16 or fp16: autocast for forward and loss; weights, optimizer and EMA stay fp32;
+    # fp16 adds a gradient scaler. Meant for GPUs (tensor cores); bf16 also runs on CPUs with bf16 support.
+    precision: str = "fp32"
     tensorboard: bool = False
     wandb: bool = False
 
@@ -399,6 +406,8 @@ def train(
         pconf = PolicyConfig(**pc)
     except (TypeError, ValueError) as exc:
         raise TrainingError(str(exc)) from exc
+    if cfg.precision not in PRECISIONS:
+        raise TrainingError(f"--precision {cfg.precision}: choose one of {', '.join(PRECISIONS)}")
     torch.manual_seed(cfg.seed)
     policy = DP3Policy(pconf).to(device)
     data = TrainingData(ds, pconf, device, shift=cfg.augment_shift)
@@ -414,6 +423,8 @@ def train(
                             fused=device.type in ("cpu", "cuda"))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: cosine_lr(s, cfg.warmup_steps, total_steps))
     ema = EMA(policy, power=cfg.ema_power)
+    amp_dtype = PRECISIONS[cfg.precision]
+    scaler = torch.amp.GradScaler(device.type, enabled=cfg.precision == "fp16")
     gen = torch.Generator(device=device).manual_seed(cfg.seed * 1000 + rank)
     step, epoch0, batch0 = 0, 0, 0
     if start:
@@ -422,6 +433,8 @@ def train(
         opt.load_state_dict(start["optimizer"])
         sched.load_state_dict(start["lr_scheduler"])
         gen.set_state(start["generator"].cpu() if device.type == "cpu" else start["generator"])
+        if start.get("grad_scaler"):
+            scaler.load_state_dict(start["grad_scaler"])
         step, epoch0, batch0 = start["step"], start["epoch"], start["batch_in_epoch"]
     model = policy
     if world > 1:
@@ -453,7 +466,8 @@ def train(
         save_checkpoint(ckpt_path, {
             "format": CHECKPOINT_FORMAT, "policy_config": pconf.to_dict(), "train_config": asdict(cfg),
             "model": policy.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
-            "lr_scheduler": sched.state_dict(), "generator": gen.get_state(), "step": step, "epoch": epoch,
+            "lr_scheduler": sched.state_dict(), "generator": gen.get_state(), "grad_scaler": scaler.state_dict(),
+            "step": step, "epoch": epoch,
             "batch_in_epoch": batch_in_epoch, "layout": layout, **meta, "saved_at": time.time(),
         })
 
@@ -474,10 +488,12 @@ def train(
             if len(windows) == 0:
                 continue
             aug = np.random.default_rng([cfg.seed, epoch, b, rank]) if data.shift else None
-            loss = model(data.batch(windows, aug), gen)
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                loss = model(data.batch(windows, aug), gen)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
             sched.step()
             ema.update(policy)
             step += 1

@@ -202,3 +202,20 @@ def test_translation_augmentation_moves_points_state_and_actions_together(lift, 
     assert TrainingData(ods, opc, torch.device("cpu"), shift=None).shift == 0.0
     with pytest.raises(TrainingError, match="ee_x/ee_y"):
         TrainingData(ods, opc, torch.device("cpu"), shift=0.05)
+
+
+def test_mixed_precision_trains_with_fp32_master_weights(lift, tmp_path):
+    common = dict(target_steps=1, batch_size=16, eval_episodes=0, device="cpu")
+    first = {}
+    for prec in ("fp32", "bf16", "fp16"):
+        s = train(str(lift), tmp_path / prec, cfg=TrainConfig(**common, precision=prec), progress=False)
+        first[prec] = s["final_loss"]
+        ck = load_checkpoint(tmp_path / prec / "latest.pt")
+        assert ck["train_config"]["precision"] == prec
+        assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
+        assert bool(ck["grad_scaler"]) == (prec == "fp16")  # the scaler's state is checkpointed for resume
+    for prec in ("bf16", "fp16"):  # autocast is on (the loss moves) and computes the same function
+        assert first[prec] != first["fp32"]
+        assert first[prec] == pytest.approx(first["fp32"], rel=0.05)
+    with pytest.raises(TrainingError, match="--precision fp8"):
+        train(str(lift), tmp_path / "bad", cfg=TrainConfig(**common, precision="fp8"), progress=False)
