@@ -1,7 +1,7 @@
 """DP3 / Simple DP3 speed on this machine: inference (batch 1, H=4, 512 points, 10 DDIM steps) and one training
 step (batch 128), our optimized path against an eager fp32 baseline of our own model in the same run.
 
-Run: python bench/policy_speed.py [--variants simple_dp3 dp3] [--threads 2] [--repeats 20]
+Run: python bench/policy_speed.py [--variants simple_dp3 dp3] [--threads 2] [--repeats 20] [--bf16]
 The baseline is the same network with the short-sequence kernel trimming off, FiLM computed inside every UNet call,
 the diffusers scheduler stepping in Python and plain (per-parameter) AdamW/EMA loops — what the official
 implementation does. The optimized inference is `predict_action` as shipped (`policy/sampler.py`: dense per-horizon
@@ -59,14 +59,15 @@ def baseline_predict(pol: DP3Policy, obs, noise):
         return pol.normalizer.unnormalize("action", x)
 
 
-def train_step_fn(pol: DP3Policy, batch, optimized: bool):
+def train_step_fn(pol: DP3Policy, batch, optimized: bool, amp: torch.dtype | None = None):
     opt = torch.optim.AdamW(pol.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6,
                             fused=optimized, foreach=False if not optimized else None)
     ema = EMA(pol, foreach=optimized)
     pol.train()
 
     def step():
-        loss = pol.compute_loss(batch)
+        with torch.autocast("cpu", dtype=amp or torch.bfloat16, enabled=amp is not None):
+            loss = pol.compute_loss(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -83,6 +84,7 @@ def main() -> None:
     ap.add_argument("--train-repeats", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=3, help="alternating baseline/optimized inference rounds")
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--bf16", action="store_true", help="also time the training step under bf16 autocast")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     official = {"simple_dp3": (0.049, 1.15), "dp3": (0.63, 13.3)}
@@ -122,6 +124,12 @@ def main() -> None:
         tf = time_it(train_step_fn(p_fast, batch, optimized=True), args.train_repeats, warmup=1)
         print(f"{variant}: train step (B=128) baseline {tb:.3f} s, optimized {tf:.3f} s -> {tb / tf:.2f}x "
               f"(official ≈ {o_train:.2f} s: {o_train / tf:.1f}x)")
+        if args.bf16:  # dp3-train --precision bf16: autocast, fp32 master weights (AMX tiles on recent Xeons)
+            p_bf = copy.deepcopy(pol)
+            tbf = time_it(train_step_fn(p_bf, batch, optimized=True, amp=torch.bfloat16), args.train_repeats,
+                          warmup=1)
+            print(f"{variant}: train step (B=128) bf16 autocast {tbf:.3f} s -> {tb / tbf:.2f}x baseline, "
+                  f"{tf / tbf:.2f}x fp32 optimized")
 
 
 if __name__ == "__main__":
