@@ -6,8 +6,8 @@ betas (0.95, 0.999), weight decay 1e-6, cosine schedule with 500 warm-up steps s
 0.75 (max 0.9999) whose weights are evaluated and deployed, batch 128, MSE on x0. One addition, on by default
 and off with ``augment_shift=0``: each training window is translated in x/y by a random offset of up to 5 cm (its
 points, its TCP state and its absolute TCP actions alike), which teaches the policy that moving the object moves the
-grasp; with 10 demonstrations it is what generalizes to unseen object positions on the grasping tasks (it hurts
-pour, whose two objects are placed independently in small ranges: bench/RESULTS.md).
+grasp; with 10 demonstrations it is what generalizes to unseen cube positions on lift (40 % → 85 %, three seeds);
+on pour the official recipe is better (70 % against 47 %: bench/RESULTS.md).
 
 Batches are gathered straight from in-memory arrays with DP3's window semantics (edge padding, To − 1 frames before
 and Ta − 1 after each episode), loading only the To observation frames the encoder uses. The shuffling order is a
@@ -37,8 +37,9 @@ from dataset.windows import window_index
 from policy.dp3 import DP3Policy, PolicyConfig
 
 CHECKPOINT_FORMAT = "dp3-toolkit/checkpoint-1"
-#: The default translation augmentation (m). With 10 demos: lift 40 → 95 %, hand_lift 70 → 95 %, drill 55 → 75 %,
-#: but pour 55 → 10 % (bench/RESULTS.md).
+#: The default translation augmentation (m). With 10 demos it lifts lift from 40 % to 85 % (mean of 3 seeds); on
+#: hand_lift and drill its 3-seed means (67 %, 55 %) match the official recipe's first seed; on pour the official
+#: recipe is better (70 % against 47 %; bench/RESULTS.md).
 AUTO_SHIFT = 0.05
 
 
