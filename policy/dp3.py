@@ -199,7 +199,7 @@ class DP3Policy(nn.Module):
         sched = self.noise_scheduler
         sched.set_timesteps(cfg.num_inference_steps)
         try:
-            sampler = FlatSampler(self.model, sched, [int(t) for t in sched.timesteps], cfg.horizon, cfg.action_dim)
+            sampler = FlatSampler(self.model, sched, [int(t) for t in sched.timesteps], cfg.horizon)
         except ValueError:  # a layer or scheduler it does not cover: the module path serves
             self.fast_sampling = False
             return None

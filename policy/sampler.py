@@ -141,7 +141,7 @@ class _Block:
 class FlatUnet:
     """`ConditionalUnet1D` at a fixed horizon: (B, H·Da) sample, flat FiLM → (B, H·Da) x0 (time-major rows)."""
 
-    def __init__(self, unet: ConditionalUnet1D, horizon: int, action_dim: int) -> None:
+    def __init__(self, unet: ConditionalUnet1D, horizon: int) -> None:
         length, first = horizon, True
         self.blocks: list[_Block] = []
         self.down: list[tuple[list[_Block], Linear | None]] = []
@@ -170,7 +170,6 @@ class FlatUnet:
         self.head = _compose(_conv(head.block[0], length)[0], pending)
         self.head_norm = _Norm(head, length)
         self.out: Linear = _conv(out, length, time_major_output=True)[0]
-        self.horizon, self.action_dim = horizon, action_dim
 
     def __call__(self, x: torch.Tensor, film: Sequence[torch.Tensor]) -> torch.Tensor:
         """`film` holds scale, bias, scale, bias, ... of the blocks in order."""
@@ -243,10 +242,9 @@ def ddim_coefficients(scheduler, timesteps: Sequence[int]) -> list[tuple[float, 
 class FlatSampler:
     """The whole DDIM loop of a UNet at one horizon and step list; rebuild it when the weights change."""
 
-    def __init__(self, unet: ConditionalUnet1D, scheduler, timesteps: Sequence[int], horizon: int,
-                 action_dim: int) -> None:
+    def __init__(self, unet: ConditionalUnet1D, scheduler, timesteps: Sequence[int], horizon: int) -> None:
         with torch.no_grad():
-            self.unet = FlatUnet(unet, horizon, action_dim)
+            self.unet = FlatUnet(unet, horizon)
             self.film = FlatFilm(unet, self.unet, timesteps)
         self.coefficients = ddim_coefficients(scheduler, timesteps)
 

@@ -140,7 +140,7 @@ def test_flat_sampler_alone_equals_the_unet_loop():
     sched = pol.noise_scheduler
     sched.set_timesteps(10)
     steps = [int(t) for t in sched.timesteps]
-    sampler = FlatSampler(pol.model, sched, steps, 4, 5)
+    sampler = FlatSampler(pol.model, sched, steps, 4)
     g = torch.Generator().manual_seed(5)
     x, cond = torch.randn(2, 4, 5, generator=g), torch.randn(2, pol.obs_encoder.output_dim * 2, generator=g)
     with torch.no_grad():
