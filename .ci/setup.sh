@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sets up dp3-toolkit on a fresh Debian machine with Python 3.11: the system packages it needs, a virtualenv in
 # .venv, PyTorch 2.13.0 (CPU) first, the locked Python packages, then the project in editable mode.
-# --test also installs Chromium for the browser tests, a zarr 2.12 environment (.venv-zarr2) for the interop test,
+# --test also installs Chromium for the browser tests, downloads PyPI's `dataset` into .wheelhouse for the packaging
+# test, a zarr 2.12 environment (.venv-zarr2) for the interop test,
 # and a MediaPipe environment (.venv-hand: the 'hand' extra, whose protobuf<5 cannot share .venv with onnx) for the
 # hand-tracking test on a real video.
 set -euo pipefail
@@ -32,6 +33,11 @@ if [[ "${1:-}" == "--test" && ! -x .venv-zarr2/bin/python ]]; then
   # The official DP3 code's zarr stack, to prove that it reads our datasets (tests/test_store.py).
   "$py" -m venv .venv-zarr2
   .venv-zarr2/bin/python -m pip --disable-pip-version-check -q install "zarr==2.12.0" "numcodecs==0.11.0" "numpy==1.26.4"
+fi
+if [[ "${1:-}" == "--test" ]]; then
+  # PyPI's `dataset` (whose import name our dataset/ folder must not shadow) for tests/test_packaging.py, which
+  # installs it with our wheel into a fresh virtual environment without reaching the network.
+  "${pip[@]}" download --no-deps -d .wheelhouse -r .ci/requirements-wheel.lock
 fi
 if [[ "${1:-}" == "--test" && ! -f .venv-hand/.complete ]]; then
   "$py" -m venv .venv-hand

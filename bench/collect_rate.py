@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-import collect
-from collect.live import LiveCollector
-from collect.recording import dataset_metadata
-from collect.tasks import TASKS
-from dataset.mcap_log import McapLogger
-from dataset.store import DatasetWriter
+from dp3_toolkit import collect
+from dp3_toolkit.collect.live import LiveCollector
+from dp3_toolkit.collect.recording import dataset_metadata
+from dp3_toolkit.collect.tasks import TASKS
+from dp3_toolkit.dataset.mcap_log import McapLogger
+from dp3_toolkit.dataset.store import DatasetWriter
 
 
 def main() -> None:

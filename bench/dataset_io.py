@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from dataset.store import TIME_CHUNK, DatasetWriter, open_dataset
-from dataset.windows import SequenceWindows
+from dp3_toolkit.dataset.store import TIME_CHUNK, DatasetWriter, open_dataset
+from dp3_toolkit.dataset.windows import SequenceWindows
 
 META = {"robot": "gripper", "task": "bench", "control_hz": 10.0, "num_points": 1024, "point_channels": 3}
 

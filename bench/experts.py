@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import time
 
-import collect
-from collect.tasks import TASKS
+from dp3_toolkit import collect
+from dp3_toolkit.collect.tasks import TASKS
 
 
 def run(task_name: str, episodes: int, first_seed: int) -> dict:

@@ -21,9 +21,9 @@ import time
 import numpy as np
 import torch
 
-from policy import model as model_module
-from policy.dp3 import DP3Policy, PolicyConfig
-from policy.train import EMA
+from dp3_toolkit.policy import model as model_module
+from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig
+from dp3_toolkit.policy.train import EMA
 
 
 def build(variant: str) -> DP3Policy:

@@ -37,11 +37,11 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-import collect  # noqa: E402,F401
-from collect.robots import get_robot  # noqa: E402
-from collect.robots.allegro import hand_xml  # noqa: E402
-from retarget import HandRetargeter, LandmarkFile, RetargetConfig, Retargeter, evaluate  # noqa: E402
-from retarget.metrics import jitter, limit_violations, pinch_distances, vector_errors  # noqa: E402
+from dp3_toolkit import collect  # noqa: E402,F401
+from dp3_toolkit.collect.robots import get_robot  # noqa: E402
+from dp3_toolkit.collect.robots.allegro import hand_xml  # noqa: E402
+from dp3_toolkit.retarget import HandRetargeter, LandmarkFile, RetargetConfig, Retargeter, evaluate  # noqa: E402
+from dp3_toolkit.retarget.metrics import jitter, limit_violations, pinch_distances, vector_errors  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dex_baseline import write_urdf  # noqa: E402
@@ -55,7 +55,7 @@ def landmarks(video: Path, cache: Path | None) -> Path:
     out = cache or Path(tempfile.mkdtemp()) / "video.npz"
     python = sys.executable if importlib.util.find_spec("mediapipe") else str(ROOT / ".venv-hand" / "bin" / "python")
     t0 = time.perf_counter()
-    r = subprocess.run([python, "-m", "retarget.cli", "track", f"video:{video}", "--out", str(out)],
+    r = subprocess.run([python, "-m", "dp3_toolkit.retarget.cli", "track", f"video:{video}", "--out", str(out)],
                        capture_output=True, text=True, cwd=ROOT)
     if r.returncode != 0:
         sys.exit(f"MediaPipe failed ({python}): {r.stderr[-1500:]}")

@@ -21,7 +21,7 @@ def main() -> None:
     from PIL import Image
 
     from cdp import Browser
-    from viewer.cli import serve
+    from dp3_toolkit.viewer.cli import serve
 
     tmp = Path(tempfile.mkdtemp(prefix="dp3shots-"))
     data = tmp / "lift.zarr"

@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-import collect
-from dataset.pointcloud import PointCloudConfig, PointCloudProcessor
-from collect.tasks import TASKS
+from dp3_toolkit import collect
+from dp3_toolkit.dataset.pointcloud import PointCloudConfig, PointCloudProcessor
+from dp3_toolkit.collect.tasks import TASKS
 
 
 def numpy_fps(points: np.ndarray, k: int) -> np.ndarray:

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset.store import DatasetWriter, open_dataset
+from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
 
 
 def make(path: Path, episodes: int, length: int) -> None:
-    import collect
+    from dp3_toolkit import collect
 
     task = collect.make_task("lift", "gripper")
     meta = task.metadata()
@@ -54,7 +54,7 @@ def main() -> None:
     ap.add_argument("--length", type=int, default=100)
     ap.add_argument("--browser", action="store_true")
     args = ap.parse_args()
-    from viewer.cli import serve
+    from dp3_toolkit.viewer.cli import serve
 
     tmp = Path(tempfile.mkdtemp(prefix="dp3view-"))
     path = tmp / "big.zarr"

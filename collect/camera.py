@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from collect.errors import InvalidCameraError
-from dataset.pointcloud import backproject
+from dp3_toolkit.collect.errors import InvalidCameraError
+from dp3_toolkit.dataset.pointcloud import backproject
 
 #: MuJoCo's camera looks along −z with y up; OpenCV's looks along +z with y down.
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])

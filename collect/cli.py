@@ -16,19 +16,19 @@ import sys
 import time
 from pathlib import Path
 
-from collect._gl import choose_gl_backend
+from dp3_toolkit.collect._gl import choose_gl_backend
 
 choose_gl_backend()
 
-from collect.camera import CameraConfig  # noqa: E402
-from collect.errors import WorkcellError  # noqa: E402
-from collect.recording import dataset_metadata, log_episode, mcap_path_for  # noqa: E402
-from collect.robots import get_robot, list_robots  # noqa: E402
-from collect.tasks import default_task, list_tasks, make_task  # noqa: E402
-from collect.tasks.base import TaskConfig  # noqa: E402
-from dataset.errors import DatasetError  # noqa: E402
-from dataset.mcap_log import McapLogger  # noqa: E402
-from dataset.store import DatasetWriter, open_dataset  # noqa: E402
+from dp3_toolkit.collect.camera import CameraConfig  # noqa: E402
+from dp3_toolkit.collect.errors import WorkcellError  # noqa: E402
+from dp3_toolkit.collect.recording import dataset_metadata, log_episode, mcap_path_for  # noqa: E402
+from dp3_toolkit.collect.robots import get_robot, list_robots  # noqa: E402
+from dp3_toolkit.collect.tasks import default_task, list_tasks, make_task  # noqa: E402
+from dp3_toolkit.collect.tasks.base import TaskConfig  # noqa: E402
+from dp3_toolkit.dataset.errors import DatasetError  # noqa: E402
+from dp3_toolkit.dataset.mcap_log import McapLogger  # noqa: E402
+from dp3_toolkit.dataset.store import DatasetWriter, open_dataset  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -116,7 +116,7 @@ def _run(args: argparse.Namespace) -> int:
 def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resumed) -> int:
     from tqdm import tqdm
 
-    from collect.scripted import scripted_episodes
+    from dp3_toolkit.collect.scripted import scripted_episodes
 
     n = args.episodes or 10
     t_start = time.perf_counter()
@@ -152,8 +152,8 @@ def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resu
 
 
 def _hand_driver(args, task):
-    from collect.hand_teleop import HandDriver
-    from retarget import RetargetConfig, RetargetError, open_source
+    from dp3_toolkit.collect.hand_teleop import HandDriver
+    from dp3_toolkit.retarget import RetargetConfig, RetargetError, open_source
 
     try:
         source = open_source(args.hand_source or "webcam:0")
@@ -164,8 +164,8 @@ def _hand_driver(args, task):
 
 
 def _teleop(args, task, writer, log, first_seed, out, source, driver=None) -> int:
-    from collect.live import LiveCollector
-    from collect.terminal import TerminalKeys
+    from dp3_toolkit.collect.live import LiveCollector
+    from dp3_toolkit.collect.terminal import TerminalKeys
 
     recorded = driver is not None and not driver.live
     use_terminal = TerminalKeys.available()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataset.errors import InvalidCropError, InvalidPointCountError  # noqa: F401  (re-exported)
+from dp3_toolkit.dataset.errors import InvalidCropError, InvalidPointCountError  # noqa: F401  (re-exported)
 
 
 class WorkcellError(Exception):

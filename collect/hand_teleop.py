@@ -15,9 +15,9 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from collect.errors import WorkcellError
-from collect.tasks.base import Task
-from retarget import HandFrame, HandSource, Retargeter, RetargetConfig
+from dp3_toolkit.collect.errors import WorkcellError
+from dp3_toolkit.collect.tasks.base import Task
+from dp3_toolkit.retarget import HandFrame, HandSource, Retargeter, RetargetConfig
 
 
 class HandDriver:

@@ -17,11 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from collect.recording import EpisodeBuffer, log_step
-from collect.tasks.base import Task
-from collect.teleop import COMMAND_KEYS, KEY_HELP, MOTION_KEYS, HeldKeys, TeleopTarget
-from dataset.mcap_log import McapLogger
-from dataset.store import DatasetWriter
+from dp3_toolkit.collect.recording import EpisodeBuffer, log_step
+from dp3_toolkit.collect.tasks.base import Task
+from dp3_toolkit.collect.teleop import COMMAND_KEYS, KEY_HELP, MOTION_KEYS, HeldKeys, TeleopTarget
+from dp3_toolkit.dataset.mcap_log import McapLogger
+from dp3_toolkit.dataset.store import DatasetWriter
 
 BROWSER_HOTKEYS = {  # viser hotkey name -> our key name (no W/A/S/D/Q/E or arrows: those move the camera)
     **{k.upper(): k for k in MOTION_KEYS if len(k) == 1},
@@ -263,7 +263,7 @@ class LiveCollector:
     def _start_browser(self, host: str, port: int) -> None:
         import viser
 
-        from collect.scene3d import (
+        from dp3_toolkit.collect.scene3d import (
             CloudView,
             MujocoView,
             add_camera_frustum,

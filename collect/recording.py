@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from collect.tasks.base import Task
-from dataset.mcap_log import McapLogger
+from dp3_toolkit.collect.tasks.base import Task
+from dp3_toolkit.dataset.mcap_log import McapLogger
 
 
 class EpisodeBuffer:

@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from collect.recording import EpisodeBuffer
-from collect.tasks import make_task
-from collect.tasks.base import TaskConfig
+from dp3_toolkit.collect.recording import EpisodeBuffer
+from dp3_toolkit.collect.tasks import make_task
+from dp3_toolkit.collect.tasks.base import TaskConfig
 
 
 @dataclass
@@ -49,7 +49,7 @@ def run_expert_episode(task, seed: int) -> EpisodeResult:
 
 
 def _worker(task_name: str, robot: str, config: TaskConfig, seeds: mp.Queue, results: mp.Queue) -> None:
-    from collect._gl import choose_gl_backend
+    from dp3_toolkit.collect._gl import choose_gl_backend
 
     choose_gl_backend()
     task = make_task(task_name, robot, config)

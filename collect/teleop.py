@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from collect.rotations import rotvec_to_matrix
+from dp3_toolkit.collect.rotations import rotvec_to_matrix
 
 MOTION_KEYS: dict[str, tuple[str, int, float]] = {
     # key: (kind, axis, sign)

@@ -7,11 +7,11 @@ import json
 import sys
 from pathlib import Path
 
-from dataset import tools
-from dataset.errors import DatasetError
-from dataset.mcap_import import TopicMap, import_dp3_log, import_ros2, is_dp3_log
-from dataset.pointcloud import CropBox
-from dataset.store import open_dataset
+from dp3_toolkit.dataset import tools
+from dp3_toolkit.dataset.errors import DatasetError
+from dp3_toolkit.dataset.mcap_import import TopicMap, import_dp3_log, import_ros2, is_dp3_log
+from dp3_toolkit.dataset.pointcloud import CropBox
+from dp3_toolkit.dataset.store import open_dataset
 
 
 def _crop(values: list[float] | None) -> CropBox | None:

@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 from mcap.reader import make_reader
 
-from dataset.errors import DatasetError
-from dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, backproject
-from dataset.store import DatasetWriter
+from dp3_toolkit.dataset.errors import DatasetError
+from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, backproject
+from dp3_toolkit.dataset.store import DatasetWriter
 
 FIELDS = ("depth", "camera_info", "point_cloud", "rgb", "joint_states", "action")
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dataset.errors import InvalidCropError, InvalidPointCountError
+from dp3_toolkit.dataset.errors import InvalidCropError, InvalidPointCountError
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ import numcodecs
 import numpy as np
 import zarr
 
-from dataset.errors import (
+from dp3_toolkit.dataset.errors import (
     CorruptDatasetError,
     IncompatibleDatasetError,
     InvalidEpisodeError,

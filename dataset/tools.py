@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from dataset.errors import CorruptDatasetError, DatasetError, IncompatibleDatasetError
-from dataset.mcap_log import McapLogger
-from dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, backproject
-from dataset.store import COMPATIBILITY_KEYS, Dataset, DatasetWriter, check_compatible, open_dataset
+from dp3_toolkit.dataset.errors import CorruptDatasetError, DatasetError, IncompatibleDatasetError
+from dp3_toolkit.dataset.mcap_log import McapLogger
+from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, backproject
+from dp3_toolkit.dataset.store import COMPATIBILITY_KEYS, Dataset, DatasetWriter, check_compatible, open_dataset
 
 Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
 

@@ -13,7 +13,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from dataset.store import Dataset
+from dp3_toolkit.dataset.store import Dataset
 
 
 def window_index(

@@ -8,12 +8,12 @@ import os
 import sys
 from pathlib import Path
 
-from collect._gl import choose_gl_backend
+from dp3_toolkit.collect._gl import choose_gl_backend
 
 choose_gl_backend()
 
-from dataset.errors import DatasetError  # noqa: E402
-from policy.train import TrainConfig, TrainingError, train  # noqa: E402
+from dp3_toolkit.dataset.errors import DatasetError  # noqa: E402
+from dp3_toolkit.policy.train import TrainConfig, TrainingError, train  # noqa: E402
 
 
 def _default_out(dataset: str, variant: str) -> str:
@@ -29,8 +29,8 @@ def _in_training_evaluator(episodes_seed: int = 1000):
     def evaluate(net, meta, episodes: int) -> float:
         import torch
 
-        from policy.deploy import Policy
-        from policy.evaluate import evaluate_policy, make_eval_task
+        from dp3_toolkit.policy.deploy import Policy
+        from dp3_toolkit.policy.evaluate import evaluate_policy, make_eval_task
 
         if "task" not in cache:
             cache["task"] = make_eval_task(meta)
@@ -87,8 +87,8 @@ def train_main(argv: list[str] | None = None) -> int:
                   "n_action_steps": args.n_action_steps, "scheduler": args.scheduler,
                   "num_inference_steps": args.inference_steps}
     try:
-        from dataset.store import open_dataset
-        from collect.tasks import TASKS
+        from dp3_toolkit.dataset.store import open_dataset
+        from dp3_toolkit.collect.tasks import TASKS
 
         ds = open_dataset(args.dataset)
         evaluate = _in_training_evaluator() if ds.attrs.get("task") in TASKS and args.eval_episodes > 0 else None
@@ -119,13 +119,13 @@ def eval_main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         if args.export_onnx:
-            from policy.deploy import Policy
+            from dp3_toolkit.policy.deploy import Policy
 
             print(f"wrote {Policy.load(args.checkpoint, device='cpu').export_onnx(args.export_onnx)}")
             return 0
         if args.episodes <= 0 or args.workers <= 0:
             raise ValueError("--episodes and --workers must be positive")
-        from policy.evaluate import evaluate_checkpoint
+        from dp3_toolkit.policy.evaluate import evaluate_checkpoint
 
         r = evaluate_checkpoint(args.checkpoint, args.episodes, args.seed, args.workers, args.device, args.video)
     except (TrainingError, DatasetError, ValueError) as exc:

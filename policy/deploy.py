@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor
-from policy.dp3 import DP3Policy, PolicyConfig
-from policy.train import TrainingError, load_checkpoint, resolve_device
+from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor
+from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig
+from dp3_toolkit.policy.train import TrainingError, load_checkpoint, resolve_device
 
 
 class Policy:
@@ -95,7 +95,7 @@ class Policy:
 
     def export_onnx(self, path: str | os.PathLike) -> str:
         """The denoiser (UNet: sample, timestep, global_cond → x0) as ONNX, for robots' onboard computers."""
-        from policy import model as model_module
+        from dp3_toolkit.policy import model as model_module
 
         cfg = self.config
         unet = _Denoiser(self.net.model).eval()

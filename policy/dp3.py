@@ -15,8 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from policy.model import ConditionalUnet1D, ObsEncoder
-from policy.normalizer import Normalizer
+from dp3_toolkit.policy.model import ConditionalUnet1D, ObsEncoder
+from dp3_toolkit.policy.normalizer import Normalizer
 
 VARIANTS = {
     "dp3": {"down_dims": (512, 1024, 2048), "blocks_per_level": 2},
@@ -100,7 +100,7 @@ class DP3Policy(nn.Module):
             {"action": config.action_dim, "agent_pos": config.state_dim, "point_cloud": 3})
         self.noise_scheduler = make_scheduler(config.scheduler, config.num_train_timesteps)
         self._ac = torch.as_tensor(self.noise_scheduler.alphas_cumprod, dtype=torch.float32)
-        #: Sample DDIM through `policy.sampler.FlatSampler` (dense per-horizon matrices, rebuilt whenever the
+        #: Sample DDIM through `dp3_toolkit.policy.sampler.FlatSampler` (dense per-horizon matrices, rebuilt whenever the
         #: weights change; same outputs to ~1e-6). For models under 50 M parameters on a CPU the whole
         #: prediction is also traced by TorchScript, which removes per-op Python overhead (it dominates Simple DP3
         #: at batch 1); DP3 is bound by weight traffic instead. The flat copy of DP3's live weights takes ~360 MB.
@@ -184,8 +184,8 @@ class DP3Policy(nn.Module):
     def _fast_predict(self, pc: torch.Tensor, st: torch.Tensor, x: torch.Tensor):
         """The flat DDIM predictor for these shapes (built or traced once per weights), or None where it does not
         apply: another scheduler, a horizon over `sampler.MAX_HORIZON`, or the plain kernels switched off."""
-        from policy import model as model_module
-        from policy.sampler import MAX_HORIZON, FlatSampler
+        from dp3_toolkit.policy import model as model_module
+        from dp3_toolkit.policy.sampler import MAX_HORIZON, FlatSampler
 
         cfg = self.config
         if not (self.fast_sampling and model_module.SHORT_SEQUENCE_KERNELS and cfg.scheduler == "ddim"

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from policy.deploy import Policy
+from dp3_toolkit.policy.deploy import Policy
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -29,10 +29,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 def make_eval_task(meta: dict[str, Any], render_rgb: bool = False):
     """The dataset's task with its camera, point count and crop, for closed-loop evaluation."""
-    import collect
-    from collect.camera import CameraConfig
-    from collect.tasks import TASKS
-    from dataset.pointcloud import CropBox
+    from dp3_toolkit import collect
+    from dp3_toolkit.collect.camera import CameraConfig
+    from dp3_toolkit.collect.tasks import TASKS
+    from dp3_toolkit.dataset.pointcloud import CropBox
 
     task_name, robot = meta.get("task"), meta.get("robot")
     if task_name not in TASKS:
@@ -71,7 +71,7 @@ def evaluate_policy(policy: Policy, task, seeds: list[int]) -> list[bool]:
 
 def _worker(args) -> list[tuple[int, bool, int]]:
     path, device, seeds = args
-    from collect._gl import choose_gl_backend
+    from dp3_toolkit.collect._gl import choose_gl_backend
 
     choose_gl_backend()
     import torch
@@ -113,7 +113,7 @@ def evaluate_checkpoint(
 def _write_video(policy: Policy, path, seed: int, out: str) -> None:
     import cv2
 
-    from collect.camera import CameraConfig, DepthCamera
+    from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
 
     task = make_eval_task(policy.meta)
     cam = DepthCamera(task.model, "front", CameraConfig(320, 240, rgb=True))

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from policy.model import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
+from dp3_toolkit.policy.model import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
 
 #: Longest horizon served: dense matrices grow with L², the live taps of a kernel-5 convolution with 5·L.
 MAX_HORIZON = 8

@@ -32,9 +32,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from dataset.store import Dataset, open_dataset
-from dataset.windows import window_index
-from policy.dp3 import DP3Policy, PolicyConfig
+from dp3_toolkit.dataset.store import Dataset, open_dataset
+from dp3_toolkit.dataset.windows import window_index
+from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig
 
 CHECKPOINT_FORMAT = "dp3-toolkit/checkpoint-1"
 #: The default translation augmentation (m). With 10 demos it lifts lift from 40 % to 85 % (mean of 3 seeds); on
@@ -347,7 +347,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise TrainingError(f"{p}: cannot be read as a checkpoint ({type(exc).__name__}: {exc})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise TrainingError(f"{p}: not a dp3-toolkit checkpoint (official state dicts load with "
-                            f"policy.dp3.load_official_state_dict)")
+                            f"dp3_toolkit.policy.dp3.load_official_state_dict)")
     return ckpt
 
 

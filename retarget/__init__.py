@@ -7,17 +7,17 @@ the landmarks in the wrist frame, solves the fingers (`HandRetargeter`: DexPilot
 workcell's action layout.
 """
 
-from retarget.arm import ArmSolver, WristMapper
-from retarget.config import ALLEGRO_RIGHT, HandModel, RetargetConfig
-from retarget.errors import HandModelError, LandmarkError, RetargetError, SourceError
-from retarget.hand import HandRetargeter
-from retarget.landmarks import HandFrame, check_landmarks, wrist_frame
-from retarget.metrics import RetargetMetrics, evaluate
-from retarget.retargeter import Retargeter, RetargetOutput
-from retarget.scale import calibrate_scale
-from retarget.sources import (HandSource, LandmarkFile, MediaPipeSource, VisionProSource, open_source,
+from dp3_toolkit.retarget.arm import ArmSolver, WristMapper
+from dp3_toolkit.retarget.config import ALLEGRO_RIGHT, HandModel, RetargetConfig
+from dp3_toolkit.retarget.errors import HandModelError, LandmarkError, RetargetError, SourceError
+from dp3_toolkit.retarget.hand import HandRetargeter
+from dp3_toolkit.retarget.landmarks import HandFrame, check_landmarks, wrist_frame
+from dp3_toolkit.retarget.metrics import RetargetMetrics, evaluate
+from dp3_toolkit.retarget.retargeter import Retargeter, RetargetOutput
+from dp3_toolkit.retarget.scale import calibrate_scale
+from dp3_toolkit.retarget.sources import (HandSource, LandmarkFile, MediaPipeSource, VisionProSource, open_source,
                               save_landmarks)
-from retarget.vector_task import VectorTask
+from dp3_toolkit.retarget.vector_task import VectorTask
 
 __all__ = [
     "ALLEGRO_RIGHT", "ArmSolver", "HandFrame", "HandModel", "HandModelError", "HandRetargeter", "HandSource",

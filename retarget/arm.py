@@ -16,7 +16,7 @@ import mink
 import mujoco
 import numpy as np
 
-from retarget.config import RetargetConfig
+from dp3_toolkit.retarget.config import RetargetConfig
 
 
 class WristMapper:

@@ -13,11 +13,11 @@ import json
 import sys
 import time
 
-from retarget.config import METHODS, RetargetConfig
-from retarget.errors import RetargetError
-from retarget.hand import HandRetargeter
-from retarget.metrics import evaluate
-from retarget.sources import open_source, save_landmarks
+from dp3_toolkit.retarget.config import METHODS, RetargetConfig
+from dp3_toolkit.retarget.errors import RetargetError
+from dp3_toolkit.retarget.hand import HandRetargeter
+from dp3_toolkit.retarget.metrics import evaluate
+from dp3_toolkit.retarget.sources import open_source, save_landmarks
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from retarget.errors import RetargetError
+from dp3_toolkit.retarget.errors import RetargetError
 
 METHODS = ("dexpilot", "vector", "position")
 

@@ -16,10 +16,10 @@ import mink
 import mujoco
 import numpy as np
 
-from retarget.config import ALLEGRO_RIGHT, HandModel, RetargetConfig
-from retarget.landmarks import WRIST, wrist_frame
-from retarget.model import SplitModel, split_model
-from retarget.vector_task import VectorTask
+from dp3_toolkit.retarget.config import ALLEGRO_RIGHT, HandModel, RetargetConfig
+from dp3_toolkit.retarget.landmarks import WRIST, wrist_frame
+from dp3_toolkit.retarget.model import SplitModel, split_model
+from dp3_toolkit.retarget.vector_task import VectorTask
 
 
 class HandRetargeter:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from retarget.errors import LandmarkError
+from dp3_toolkit.retarget.errors import LandmarkError
 
 NAMES: tuple[str, ...] = (
     "wrist",

@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from retarget.hand import HandRetargeter
-from retarget.landmarks import HandFrame
+from dp3_toolkit.retarget.hand import HandRetargeter
+from dp3_toolkit.retarget.landmarks import HandFrame
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from retarget.config import HandModel
-from retarget.errors import HandModelError
+from dp3_toolkit.retarget.config import HandModel
+from dp3_toolkit.retarget.errors import HandModelError
 
 def load_spec(source: mujoco.MjSpec | str | Path) -> mujoco.MjSpec:
     """A fresh MjSpec from a spec (copied), an MJCF path or an MJCF string."""

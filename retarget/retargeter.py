@@ -16,12 +16,12 @@ import mink
 import mujoco
 import numpy as np
 
-from retarget.arm import ArmSolver, WristMapper
-from retarget.config import ALLEGRO_RIGHT, HandModel, RetargetConfig
-from retarget.errors import RetargetError
-from retarget.hand import HandRetargeter
-from retarget.landmarks import HandFrame
-from retarget.model import split_model
+from dp3_toolkit.retarget.arm import ArmSolver, WristMapper
+from dp3_toolkit.retarget.config import ALLEGRO_RIGHT, HandModel, RetargetConfig
+from dp3_toolkit.retarget.errors import RetargetError
+from dp3_toolkit.retarget.hand import HandRetargeter
+from dp3_toolkit.retarget.landmarks import HandFrame
+from dp3_toolkit.retarget.model import split_model
 
 EE_NAMES = ("ee_x", "ee_y", "ee_z", "ee_rx", "ee_ry", "ee_rz")
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from retarget.hand import HandRetargeter
-from retarget.landmarks import check_landmarks, hand_lengths
+from dp3_toolkit.retarget.hand import HandRetargeter
+from dp3_toolkit.retarget.landmarks import check_landmarks, hand_lengths
 
 
 def calibrate_scale(hand: HandRetargeter, flat_hand: np.ndarray, open_q: np.ndarray | None = None) -> float:

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from retarget.errors import SourceError
-from retarget.landmarks import HandFrame, check_handedness, check_landmarks
+from dp3_toolkit.retarget.errors import SourceError
+from dp3_toolkit.retarget.landmarks import HandFrame, check_handedness, check_landmarks
 
 KINDS = ("file", "video", "webcam", "visionpro")
 

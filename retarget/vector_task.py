@@ -17,7 +17,7 @@ import mink
 import mujoco
 import numpy as np
 
-from retarget.errors import HandModelError
+from dp3_toolkit.retarget.errors import HandModelError
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-import collect  # noqa: F401  (chooses the headless GL backend before anything imports mujoco)
+from dp3_toolkit import collect  # noqa: F401  (chooses the headless GL backend before anything imports mujoco)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from retarget import HandFrame, HandRetargeter
+from dp3_toolkit.retarget import HandFrame, HandRetargeter
 
 
 def synthetic_landmarks(hand: HandRetargeter, q: np.ndarray, scale: float | None = None) -> np.ndarray:

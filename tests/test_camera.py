@@ -6,10 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
-import collect
-from collect.camera import CameraConfig, DepthCamera
-from dataset.pointcloud import backproject
-from collect.errors import InvalidCameraError
+from dp3_toolkit import collect
+from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
+from dp3_toolkit.dataset.pointcloud import backproject
+from dp3_toolkit.collect.errors import InvalidCameraError
 
 
 def _ray_points(task, camera: DepthCamera, stride: int = 1):

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collect.teleop import HeldKeys
-from collect.terminal import decode
-from dataset.mcap_import import read_dp3_log
-from dataset.store import open_dataset
-from dataset.tools import validate
+from dp3_toolkit.collect.teleop import HeldKeys
+from dp3_toolkit.collect.terminal import decode
+from dp3_toolkit.dataset.mcap_import import read_dp3_log
+from dp3_toolkit.dataset.store import open_dataset
+from dp3_toolkit.dataset.tools import validate
 
 BIN = Path(sys.executable).parent
 COLLECT = str(BIN / "dp3-collect")
@@ -250,8 +250,8 @@ def test_browser_hotkeys_and_buttons_through_headless_chromium(tmp_path):
 
 def _landmark_file(path: Path, frames: int = 60) -> np.ndarray:
     """A synthetic operator: fingers closing smoothly, the wrist moving 6 cm toward the camera. Returns the poses."""
-    from collect.robots.allegro import hand_xml
-    from retarget import HandRetargeter, save_landmarks
+    from dp3_toolkit.collect.robots.allegro import hand_xml
+    from dp3_toolkit.retarget import HandRetargeter, save_landmarks
     from tests.hand_helpers import frames_from_poses
 
     hand = HandRetargeter(hand_xml())
@@ -291,13 +291,13 @@ def test_hand_source_from_a_landmark_file_drives_the_allegro(tmp_path):
 
 def test_hand_driver_live_path_clutch_and_browser_status(tmp_path):
     """A live source (read on a thread) through LiveCollector with its browser view: status, clutch, holding."""
-    from collect.hand_teleop import HandDriver
-    from collect.live import LiveCollector
-    from collect.recording import dataset_metadata
-    from collect.tasks import make_task
-    from collect.tasks.base import TaskConfig
-    from dataset.store import DatasetWriter
-    from retarget import LandmarkFile
+    from dp3_toolkit.collect.hand_teleop import HandDriver
+    from dp3_toolkit.collect.live import LiveCollector
+    from dp3_toolkit.collect.recording import dataset_metadata
+    from dp3_toolkit.collect.tasks import make_task
+    from dp3_toolkit.collect.tasks.base import TaskConfig
+    from dp3_toolkit.dataset.store import DatasetWriter
+    from dp3_toolkit.retarget import LandmarkFile
 
     _landmark_file(tmp_path / "hand.npz", frames=30)
     source = LandmarkFile(tmp_path / "hand.npz")

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from helpers import META, episode
 
-from dataset.cli import main
-from dataset.store import DatasetWriter, open_dataset
+from dp3_toolkit.dataset.cli import main
+from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
 
 BIN = Path(sys.executable).parent
 

@@ -9,12 +9,12 @@ from mcap.reader import make_reader
 from mcap_ros2.writer import Writer as Ros2Writer
 from ros2_msgs import header, msgdef
 
-import collect
-from dataset.mcap_import import McapImportError, TopicMap, import_dp3_log, import_ros2, read_dp3_log
-from dataset.mcap_log import SCHEMAS, McapLogger
-from dataset.pointcloud import CropBox
-from dataset.store import DatasetWriter, open_dataset
-from dataset.tools import export_mcap
+from dp3_toolkit import collect
+from dp3_toolkit.dataset.mcap_import import McapImportError, TopicMap, import_dp3_log, import_ros2, read_dp3_log
+from dp3_toolkit.dataset.mcap_log import SCHEMAS, McapLogger
+from dp3_toolkit.dataset.pointcloud import CropBox
+from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
+from dp3_toolkit.dataset.tools import export_mcap
 
 
 def test_logger_writes_foxglove_schemas_and_round_trips(tmp_path):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dataset.errors import InvalidCropError, InvalidPointCountError
-from dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, farthest_point_indices
+from dp3_toolkit.dataset.errors import InvalidCropError, InvalidPointCountError
+from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, farthest_point_indices
 
 BOX = CropBox((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
 

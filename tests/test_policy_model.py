@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from policy import model as model_module
-from policy.dp3 import DP3Policy, PolicyConfig
-from policy.model import ConditionalUnet1D, PointNetEncoder
-from policy.normalizer import Normalizer
+from dp3_toolkit.policy import model as model_module
+from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig
+from dp3_toolkit.policy.model import ConditionalUnet1D, PointNetEncoder
+from dp3_toolkit.policy.normalizer import Normalizer
 
 
 def _params(m):

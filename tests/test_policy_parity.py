@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from policy import model as model_module
-from policy.dp3 import DP3Policy, PolicyConfig, load_official_state_dict
+from dp3_toolkit.policy import model as model_module
+from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig, load_official_state_dict
 
 ATOL = RTOL = 1e-5
 MODELS = [("simple_dp3", "simple_dp3", None), ("dp3_small", "dp3", (32, 64, 128))]
@@ -69,7 +69,7 @@ def test_predict_action_matches(official, kernels):
 def test_normalizer_fit_reproduces_official_parameters(official, shared):
     name, root, pol = official
     d = np.load(root / "synthetic_dataset.npz")
-    from policy.normalizer import Normalizer
+    from dp3_toolkit.policy.normalizer import Normalizer
 
     ours = Normalizer().fit({"action": d["action"], "agent_pos": d["agent_pos"], "point_cloud": d["point_cloud"]})
     for key in ("action", "agent_pos", "point_cloud"):

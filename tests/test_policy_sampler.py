@@ -11,9 +11,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from policy import model as model_module
-from policy.dp3 import DP3Policy, PolicyConfig, make_scheduler
-from policy.sampler import FlatSampler, _conv, ddim_coefficients
+from dp3_toolkit.policy import model as model_module
+from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig, make_scheduler
+from dp3_toolkit.policy.sampler import FlatSampler, _conv, ddim_coefficients
 
 
 @pytest.mark.parametrize("length", [1, 2, 4, 8])

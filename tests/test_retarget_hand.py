@@ -6,10 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from collect.robots.allegro import hand_xml
-from retarget import ALLEGRO_RIGHT, HandModel, HandModelError, HandRetargeter, RetargetConfig, RetargetError
-from retarget import calibrate_scale, evaluate
-from retarget.metrics import jitter, limit_violations
+from dp3_toolkit.collect.robots.allegro import hand_xml
+from dp3_toolkit.retarget import ALLEGRO_RIGHT, HandModel, HandModelError, HandRetargeter, RetargetConfig, RetargetError
+from dp3_toolkit.retarget import calibrate_scale, evaluate
+from dp3_toolkit.retarget.metrics import jitter, limit_violations
 from tests.hand_helpers import frames_from_poses, smooth_poses, synthetic_landmarks
 
 

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collect.robots.allegro import hand_xml
-from retarget import (HandFrame, HandRetargeter, LandmarkFile, Retargeter, SourceError, VisionProSource, evaluate,
+from dp3_toolkit.collect.robots.allegro import hand_xml
+from dp3_toolkit.retarget import (HandFrame, HandRetargeter, LandmarkFile, Retargeter, SourceError, VisionProSource, evaluate,
                       open_source, save_landmarks)
-from retarget.sources import AVP_TO_MEDIAPIPE
+from dp3_toolkit.retarget.sources import AVP_TO_MEDIAPIPE
 from tests.hand_helpers import synthetic_landmarks
 
 
@@ -117,7 +117,7 @@ def test_mediapipe_on_the_shared_video(shared, tmp_path):
     if python is None:
         pytest.skip("the 'hand' extra (MediaPipe) is not installed here or in .venv-hand")
     out = tmp_path / "video.npz"
-    run = subprocess.run([str(python), "-m", "retarget.cli", "track", f"video:{video}", "--out", str(out),
+    run = subprocess.run([str(python), "-m", "dp3_toolkit.retarget.cli", "track", f"video:{video}", "--out", str(out),
                           "--max-frames", "45"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "45 frames" in run.stdout
@@ -135,12 +135,12 @@ def test_mediapipe_on_the_shared_video(shared, tmp_path):
 
 
 def test_dp3_retarget_cli(tmp_path, hand):
-    from collect.robots.allegro import hand_xml as xml
+    from dp3_toolkit.collect.robots.allegro import hand_xml as xml
 
     lm = synthetic_landmarks(hand, hand.q)
     save_landmarks(tmp_path / "in.npz", [HandFrame(k / 30, lm) for k in range(10)])
     (tmp_path / "hand.xml").write_text(xml())
-    exe = [sys.executable, "-m", "retarget.cli"]
+    exe = [sys.executable, "-m", "dp3_toolkit.retarget.cli"]
     r = subprocess.run([*exe, "track", f"file:{tmp_path / 'in.npz'}", "--out", str(tmp_path / "out.npz")],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0 and "10 frames (10 tracked)" in r.stdout, r.stderr

@@ -6,9 +6,9 @@ import mujoco
 import numpy as np
 import pytest
 
-import collect
-from collect.errors import RobotModelError, UnknownRobotError
-from collect.robots import allegro, get_robot, gripper, list_robots, panda, robot_from_mjcf
+from dp3_toolkit import collect
+from dp3_toolkit.collect.errors import RobotModelError, UnknownRobotError
+from dp3_toolkit.collect.robots import allegro, get_robot, gripper, list_robots, panda, robot_from_mjcf
 
 
 def test_registry_lists_builtin_robots():

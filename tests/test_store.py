@@ -16,10 +16,10 @@ import pytest
 import zarr
 from helpers import META, episode
 
-from dataset.errors import CorruptDatasetError, IncompatibleDatasetError, InvalidEpisodeError, NotADatasetError
-from dataset.store import DatasetWriter, open_dataset
-from dataset.tools import validate
-from dataset.windows import SequenceWindows, window_index
+from dp3_toolkit.dataset.errors import CorruptDatasetError, IncompatibleDatasetError, InvalidEpisodeError, NotADatasetError
+from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
+from dp3_toolkit.dataset.tools import validate
+from dp3_toolkit.dataset.windows import SequenceWindows, window_index
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -113,7 +113,7 @@ _WRITER = textwrap.dedent(
     import sys, time
     sys.path.insert(0, {tests!r})
     from helpers import META, episode
-    from dataset.store import DatasetWriter
+    from dp3_toolkit.dataset.store import DatasetWriter
     w = DatasetWriter.open_or_create({path!r}, dict(META, num_points=4096))
     print("ready", flush=True)
     s = w.n_episodes

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import collect
-from collect.errors import UnknownRobotError, UnknownTaskError, WorkcellError
-from collect.tasks import TASKS, default_task, list_tasks
+from dp3_toolkit import collect
+from dp3_toolkit.collect.errors import UnknownRobotError, UnknownTaskError, WorkcellError
+from dp3_toolkit.collect.tasks import TASKS, default_task, list_tasks
 
 
 def _rollout(task, seed):

@@ -16,9 +16,9 @@ import pytest
 import torch
 import zarr
 
-from dataset.store import DatasetWriter, open_dataset
-from policy.deploy import Policy
-from policy.train import TrainConfig, TrainingError, load_checkpoint, train
+from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
+from dp3_toolkit.policy.deploy import Policy
+from dp3_toolkit.policy.train import TrainConfig, TrainingError, load_checkpoint, train
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
@@ -171,8 +171,8 @@ def test_ddp_with_two_cpu_processes(lift, tmp_path):
 
 
 def test_translation_augmentation_moves_points_state_and_actions_together(lift, tmp_path):
-    from policy.dp3 import PolicyConfig
-    from policy.train import AUTO_SHIFT, TrainingData
+    from dp3_toolkit.policy.dp3 import PolicyConfig
+    from dp3_toolkit.policy.train import AUTO_SHIFT, TrainingData
     from tests.helpers import META, episode
 
     ds = open_dataset(lift)

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from test_store import _official_store
 
-from dataset.store import DatasetWriter
-from viewer.cli import ViewerError, serve
+from dp3_toolkit.dataset.store import DatasetWriter
+from dp3_toolkit.viewer.cli import ViewerError, serve
 
 BIN = Path(sys.executable).parent
 

@@ -21,8 +21,8 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
-from collect.robots import get_robot, list_robots
-from collect.scene3d import (
+from dp3_toolkit.collect.robots import get_robot, list_robots
+from dp3_toolkit.collect.scene3d import (
     CloudView,
     MujocoView,
     add_camera_frustum,
@@ -30,7 +30,7 @@ from collect.scene3d import (
     depth_to_rgb,
     frame_workcell,
 )
-from dataset.store import Dataset
+from dp3_toolkit.dataset.store import Dataset
 
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 _COLORS = ["#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#46f0f0", "#f032e6", "#bcf60c",

@@ -7,12 +7,12 @@ import socket
 import sys
 import threading
 
-from collect._gl import choose_gl_backend
+from dp3_toolkit.collect._gl import choose_gl_backend
 
 choose_gl_backend()
 
-from dataset.errors import DatasetError  # noqa: E402
-from dataset.store import open_dataset  # noqa: E402
+from dp3_toolkit.dataset.errors import DatasetError  # noqa: E402
+from dp3_toolkit.dataset.store import open_dataset  # noqa: E402
 
 
 class ViewerError(Exception):
@@ -34,7 +34,7 @@ def serve(path: str, host: str = "127.0.0.1", port: int = 8080, storage_options:
     """Open the dataset and start the viewer; returns (server, viewer, url). The caller keeps it running."""
     import viser
 
-    from viewer.app import DatasetViewer
+    from dp3_toolkit.viewer.app import DatasetViewer
 
     ds = open_dataset(path, storage_options)
     if ds.n_episodes == 0:

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.errors import UnknownRobotError
-from collect.robots import allegro, gripper, panda
-from collect.robots.base import Robot, RobotRoles, load_spec
+from dp3_toolkit.collect.errors import UnknownRobotError
+from dp3_toolkit.collect.robots import allegro, gripper, panda
+from dp3_toolkit.collect.robots.base import Robot, RobotRoles, load_spec
 
 _REGISTRY: dict[str, Robot] = {}
 

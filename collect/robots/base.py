@@ -9,7 +9,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from collect.errors import RobotModelError
+from dp3_toolkit.collect.errors import RobotModelError
 
 
 @dataclass(frozen=True)

@@ -16,12 +16,12 @@ from typing import Any, ClassVar
 import mujoco
 import numpy as np
 
-from collect.camera import CameraConfig, DepthCamera
-from collect.errors import UnknownTaskError, WorkcellError
-from collect.ik import ArmIK
-from dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor
-from collect.robots import Robot, get_robot
-from collect.rotations import look_at_xyaxes, matrix_to_rotvec, rotvec_to_matrix
+from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
+from dp3_toolkit.collect.errors import UnknownTaskError, WorkcellError
+from dp3_toolkit.collect.ik import ArmIK
+from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor
+from dp3_toolkit.collect.robots import Robot, get_robot
+from dp3_toolkit.collect.rotations import look_at_xyaxes, matrix_to_rotvec, rotvec_to_matrix
 
 ROBOT_PREFIX = "robot/"
 

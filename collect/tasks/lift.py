@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from collect.rotations import rotvec_to_matrix, yaw_quat
-from collect.tasks.base import Task, WaypointExpert
+from dp3_toolkit.collect.rotations import rotvec_to_matrix, yaw_quat
+from dp3_toolkit.collect.tasks.base import Task, WaypointExpert
 
 HALF = 0.0225
 

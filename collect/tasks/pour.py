@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from collect.rotations import rotvec_to_matrix
-from collect.tasks.base import Task, WaypointExpert
-from collect.tasks.lift import top_down
+from dp3_toolkit.collect.rotations import rotvec_to_matrix
+from dp3_toolkit.collect.tasks.base import Task, WaypointExpert
+from dp3_toolkit.collect.tasks.lift import top_down
 
 BOWL_R = 0.055
 WALL_T = 0.004  # half thickness
