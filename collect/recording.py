@@ -27,7 +27,10 @@ class EpisodeBuffer:
     def __len__(self) -> int:
         return len(self.frames.get("action", []))
 
-    def add(self, obs: dict[str, np.ndarray], action: np.ndarray, t: float) -> None:
+    def add(self, obs: dict[str, np.ndarray], action: np.ndarray, t: float,
+            extra: dict[str, np.ndarray] | None = None) -> None:
+        """One frame: the observation before acting, the action taken, its time, and any ``extra`` per-frame
+        arrays (e.g. the chunk a policy planned)."""
         if self.t0 is None:
             self.t0 = t
         row = {
@@ -42,6 +45,7 @@ class EpisodeBuffer:
                 row[key] = obs[key]
         if "rgb" in obs:
             row["img"] = obs["rgb"]
+        row.update(extra or {})
         for k, v in row.items():
             self.frames.setdefault(k, []).append(np.asarray(v).copy())
 
@@ -72,7 +76,7 @@ def log_step(log: McapLogger, task: Task, obs: dict[str, np.ndarray], action: np
              **{k: obs[k] for k in ("point_cloud", "depth") if k in obs}}
     if "rgb" in obs:
         frame["img"] = obs["rgb"]
-    log.log_frame(t, frame, names, task.action_names, task.action_names)
+    log.log_frame(t, frame, names, task.state_names, task.action_names)
     pos, rot = task.tcp_pose()
     tcp = np.eye(4)
     tcp[:3, :3], tcp[:3, 3] = rot, pos
@@ -87,7 +91,7 @@ def log_episode(log: McapLogger, task: Task, frames: dict[str, np.ndarray], epis
     n = len(frames["action"])
     for i in range(n):
         log.log_frame(t0 + float(frames["timestamp"][i]), {k: v[i] for k, v in frames.items()}, names,
-                      task.action_names, task.action_names)
+                      task.state_names, task.action_names)
     t_end = t0 + (float(frames["timestamp"][-1]) if n else 0.0) + 1.0 / task.config.control_hz
     log.log_event(t_end, "save", episode, seed, success)
     return t_end

@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop", nargs=6, type=float, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"))
     p.add_argument("--num-points", type=int)
     p.add_argument("--rgb", action="store_true", help="6-channel clouds coloured from data/img")
+    p.add_argument("--voxel-size", type=float, metavar="M", help="voxel downsampling (m) before sampling")
+    p.add_argument("--outliers", type=int, default=0, metavar="K",
+                   help="statistical outlier removal over K neighbours (2 std) before sampling")
 
     p = sub.add_parser("export-mcap", help="write the dataset as an MCAP log (Foxglove)")
     p.add_argument("dataset")
@@ -155,7 +158,8 @@ def _run(args: argparse.Namespace, progress) -> int:
         return 0
     if args.verb == "reprocess":
         n = tools.reprocess(args.dataset, args.out, crop=_crop(args.crop), num_points=args.num_points,
-                            use_rgb=args.rgb, progress=progress)
+                            use_rgb=args.rgb, voxel_size=args.voxel_size, outlier_neighbors=args.outliers,
+                            progress=progress)
         print(f"wrote {args.out} with {n} reprocessed episodes")
         return 0
     if args.verb == "export-mcap":

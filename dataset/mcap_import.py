@@ -25,7 +25,13 @@ import numpy as np
 from mcap.reader import make_reader
 
 from dp3_toolkit.dataset.errors import DatasetError
-from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, backproject
+from dp3_toolkit.dataset.pointcloud import (
+    PROCESSING_KEY,
+    CropBox,
+    PointCloudConfig,
+    PointCloudProcessor,
+    backproject,
+)
 from dp3_toolkit.dataset.store import DatasetWriter
 
 FIELDS = ("depth", "camera_info", "point_cloud", "rgb", "joint_states", "action")
@@ -344,6 +350,7 @@ def ros2_episode(path: str | os.PathLike, mapping: TopicMap) -> tuple[dict[str, 
         "state_names": state_names,
         "action_names": action_names,
         "crop_box": mapping.crop.as_list() if mapping.crop else None,
+        PROCESSING_KEY: proc.config.to_record(),
         "topics": mapping.topics,
     }
     if intr is not None and "depth" in out:

@@ -9,7 +9,9 @@ point sampling to exactly N points, zero-padded when fewer survive (as DP3 does)
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -77,6 +79,48 @@ class PointCloudConfig:
     @property
     def channels(self) -> int:
         return 6 if self.use_rgb else 3
+
+    def to_record(self) -> dict[str, Any]:
+        """The settings as the dataset attribute ``point_cloud_processing`` (JSON), so that whatever processes a raw
+        cloud later (deployment, evaluation, reprocessing) can repeat exactly what the recording did."""
+        return {"frame": "world", "crop_box": self.crop.as_list() if self.crop else None, "voxel_size": self.voxel_size,
+                "outlier_neighbors": int(self.outlier_neighbors), "outlier_std": float(self.outlier_std),
+                "fps": self.fps, "num_points": int(self.num_points), "use_rgb": bool(self.use_rgb),
+                "padding": "zeros"}
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> PointCloudConfig:
+        """The inverse of `to_record`; refuses a record this version cannot reproduce."""
+        if record.get("padding", "zeros") != "zeros" or record.get("frame", "world") != "world":
+            raise ValueError(f"point_cloud_processing {dict(record)} uses a padding or frame this version of "
+                             f"dp3-toolkit does not implement (zero padding in the world frame)")
+        crop = record.get("crop_box")
+        return cls(num_points=int(record["num_points"]),
+                   crop=CropBox(tuple(crop[0]), tuple(crop[1])) if crop else None,
+                   use_rgb=bool(record.get("use_rgb", False)), fps=str(record.get("fps", "kdline")),
+                   voxel_size=record.get("voxel_size"), outlier_neighbors=int(record.get("outlier_neighbors", 0)),
+                   outlier_std=float(record.get("outlier_std", 2.0)))
+
+
+#: The dataset attribute that records how the stored clouds were made from raw points (`PointCloudConfig.to_record`).
+PROCESSING_KEY = "point_cloud_processing"
+
+
+def processing_from_attrs(attrs: Mapping[str, Any]) -> PointCloudConfig | None:
+    """How a dataset's clouds were processed, from its attributes; None when it does not say (official DP3 stores).
+
+    Stores written by dp3-toolkit before the attribute existed could only crop and sample (no command exposed the
+    voxel or outlier filters), so their crop box and point count describe the processing completely.
+    """
+    record = attrs.get(PROCESSING_KEY)
+    if record:
+        return PointCloudConfig.from_record(record)
+    if attrs.get("source_format") == "dp3-toolkit" and attrs.get("num_points"):
+        crop = attrs.get("crop_box")
+        return PointCloudConfig(num_points=int(attrs["num_points"]),
+                                crop=CropBox(tuple(crop[0]), tuple(crop[1])) if crop else None,
+                                use_rgb=int(attrs.get("point_channels") or 3) >= 6)
+    return None
 
 
 def farthest_point_indices(points: np.ndarray, k: int, method: str = "kdline") -> np.ndarray:

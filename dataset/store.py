@@ -59,6 +59,7 @@ COMPATIBILITY_KEYS = (
     "state_names",
     "action_names",
     "crop_box",
+    "point_cloud_processing",
     "camera",
     "action_mode",
 )

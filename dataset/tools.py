@@ -17,7 +17,13 @@ import numpy as np
 
 from dp3_toolkit.dataset.errors import CorruptDatasetError, DatasetError, IncompatibleDatasetError
 from dp3_toolkit.dataset.mcap_log import McapLogger
-from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, backproject
+from dp3_toolkit.dataset.pointcloud import (
+    PROCESSING_KEY,
+    CropBox,
+    PointCloudConfig,
+    PointCloudProcessor,
+    backproject,
+)
 from dp3_toolkit.dataset.store import COMPATIBILITY_KEYS, Dataset, DatasetWriter, check_compatible, open_dataset
 
 Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
@@ -240,9 +246,12 @@ def reprocess(
     crop: CropBox | None = None,
     num_points: int | None = None,
     use_rgb: bool = False,
+    voxel_size: float | None = None,
+    outlier_neighbors: int = 0,
     progress: Progress = _no_progress,
 ) -> int:
-    """Regenerate every frame's cloud from stored depth and camera metadata into a new store at ``out``."""
+    """Regenerate every frame's cloud from stored depth and camera metadata into a new store at ``out``; the new
+    processing settings are recorded in its ``point_cloud_processing`` attribute."""
     p, o = str(path), str(out)
     ds = open_dataset(p)
     if Path(o).exists():
@@ -255,7 +264,8 @@ def reprocess(
     old_crop = ds.attrs.get("crop_box")
     crop = crop or (CropBox(tuple(old_crop[0]), tuple(old_crop[1])) if old_crop else None)
     n = num_points or int(ds.attrs.get("num_points") or ds.data["point_cloud"].shape[1])
-    proc = PointCloudProcessor(PointCloudConfig(num_points=n, crop=crop, use_rgb=use_rgb))
+    proc = PointCloudProcessor(PointCloudConfig(num_points=n, crop=crop, use_rgb=use_rgb, voxel_size=voxel_size,
+                                                outlier_neighbors=outlier_neighbors))
     k, ext = np.asarray(cam["intrinsics"]), np.asarray(cam["extrinsics"])
 
     def transform(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -267,7 +277,8 @@ def reprocess(
         return {**frames, "point_cloud": np.stack(clouds)}
 
     meta = {**ds.attrs, "num_points": n, "point_channels": proc.config.channels,
-            "crop_box": crop.as_list() if crop else None, "reprocessed_from": p}
+            "crop_box": crop.as_list() if crop else None, PROCESSING_KEY: proc.config.to_record(),
+            "reprocessed_from": p}
     def build(tmp: str) -> None:
         w = DatasetWriter.create(tmp, meta)
         copy_episodes(ds, w, list(range(ds.n_episodes)), transform=transform, progress=progress, desc="reprocess")

@@ -46,14 +46,13 @@ def window_index(
     return np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 4), np.int64)
 
 
-def _pad(data: np.ndarray, horizon: int, s0: int, s1: int) -> np.ndarray:
-    if s0 == 0 and s1 == horizon:
-        return data
-    out = np.empty((horizon, *data.shape[1:]), dtype=data.dtype)
-    out[:s0] = data[0]
-    out[s1:] = data[-1]
-    out[s0:s1] = data
-    return out
+def window_frames(rows: np.ndarray, horizon: int) -> np.ndarray:
+    """(n, horizon) absolute frame indices of `window_index` rows, edge padding included: position ``j`` of a
+    window reads frame ``clip(buffer_start + j - sample_start, buffer_start, buffer_end - 1)``. The trainer gathers
+    its batches with exactly these indices."""
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1, 4)
+    b0, b1, s0 = rows[:, 0:1], rows[:, 1:2], rows[:, 2:3]
+    return np.clip(b0 + np.arange(horizon)[None] - s0, b0, b1 - 1)
 
 
 class SequenceWindows(Sequence):
@@ -83,9 +82,10 @@ class SequenceWindows(Sequence):
         return len(self.index)
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:  # type: ignore[override]
-        b0, b1, s0, s1 = (int(v) for v in self.index[i])
+        b0, b1 = (int(v) for v in self.index[i, :2])
+        frames = window_frames(self.index[i], self.horizon)[0] - b0  # positions within the real frames
         out = {}
         for key in self.keys:
             data = self._arrays[key][b0:b1] if self._arrays is not None else self.dataset._read(key, b0, b1)
-            out[key] = _pad(data, self.horizon, s0, s1)
+            out[key] = data[frames]
         return out

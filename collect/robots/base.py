@@ -69,8 +69,13 @@ class Robot:
 
     @property
     def action_names(self) -> tuple[str, ...]:
-        """Names of ``agent_pos`` / action dimensions: TCP position, TCP rotation vector, then the tool."""
+        """Names of the action dimensions: TCP position, TCP rotation vector, then the tool (targets)."""
         return ("ee_x", "ee_y", "ee_z", "ee_rx", "ee_ry", "ee_rz", *self.roles.tool_names)
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """Names of the ``agent_pos`` dimensions: the same quantities as the action, measured."""
+        return self.action_names
 
     def validate(self) -> None:
         """Compile the robot and check that every role names an element of the right kind; raise `RobotModelError`."""

@@ -40,7 +40,7 @@ def gripper_parts() -> ToolParts:
       <body name="left_finger" pos="0 0 0.0584" gravcomp="1">{finger.format(j="finger_joint1", pad="left_pad")}</body>
       <body name="right_finger" pos="0 0 0.0584" quat="0 0 0 1" gravcomp="1">{finger.format(j="finger_joint2", pad="right_pad")}</body>
     </body>"""
-    sections = f"""
+    sections = """
   <tendon>
     <fixed name="opening"><joint joint="finger_joint1" coef="1"/><joint joint="finger_joint2" coef="1"/></fixed>
   </tendon>

@@ -19,7 +19,7 @@ import numpy as np
 from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
 from dp3_toolkit.collect.errors import UnknownTaskError, WorkcellError
 from dp3_toolkit.collect.ik import ArmIK
-from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor
+from dp3_toolkit.dataset.pointcloud import PROCESSING_KEY, CropBox, PointCloudConfig, PointCloudProcessor
 from dp3_toolkit.collect.robots import Robot, get_robot
 from dp3_toolkit.collect.rotations import look_at_xyaxes, matrix_to_rotvec, rotvec_to_matrix
 
@@ -37,6 +37,8 @@ class TaskConfig:
     use_rgb_cloud: bool = False
     voxel_size: float | None = None
     outlier_neighbors: int = 0
+    outlier_std: float = 2.0
+    fps: str = "kdline"
     action_mode: str = "absolute"
     max_steps: int | None = None
     physics_dt: float = 0.002
@@ -108,6 +110,8 @@ class Task(ABC):
                 use_rgb=self.config.use_rgb_cloud,
                 voxel_size=self.config.voxel_size,
                 outlier_neighbors=self.config.outlier_neighbors,
+                outlier_std=self.config.outlier_std,
+                fps=self.config.fps,
             )
         )
         self.rng = np.random.default_rng()
@@ -179,6 +183,11 @@ class Task(ABC):
     @property
     def action_names(self) -> tuple[str, ...]:
         return self.robot.action_names
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """The layout of ``agent_pos`` (what a policy's state input must match)."""
+        return self.robot.state_names
 
     @property
     def action_dim(self) -> int:
@@ -313,8 +322,9 @@ class Task(ABC):
             "crop_box": self.crop.as_list(),
             "num_points": self.config.num_points,
             "point_channels": self.pointcloud.config.channels,
-            "state_names": list(self.robot.action_names),
-            "action_names": list(self.robot.action_names),
+            PROCESSING_KEY: self.pointcloud.config.to_record(),
+            "state_names": list(self.state_names),
+            "action_names": list(self.action_names),
             "joint_names": joint_names,
             "home_rotation": self.home_rotation.tolist(),
             "randomization": self.randomization,
