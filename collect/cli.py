@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-browser", action="store_true", help="teleop from the terminal only")
     ap.add_argument("--workers", type=int, default=1, help="scripted: parallel worker processes")
     ap.add_argument("--keep-failures", action="store_true", help="also keep episodes the task's detector failed")
+    ap.add_argument("--expert-noise", type=float, default=0.0, metavar="M",
+                    help="scripted: execute the expert's actions with a smooth random TCP offset of M metres (std) "
+                         "while recording its own actions (noise-injected demonstrations)")
     ap.add_argument("--no-mcap", action="store_true", help="do not write the raw MCAP session log")
     ap.add_argument("--width", type=int, default=84, help="depth camera width (px)")
     ap.add_argument("--height", type=int, default=84, help="depth camera height (px)")
@@ -87,12 +90,18 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
     if args.workers <= 0:
         raise ValueError(f"--workers must be positive, got {args.workers}")
+    if not 0 <= args.expert_noise < 0.1:
+        raise ValueError(f"--expert-noise must be in [0, 0.1) metres, got {args.expert_noise}")
+    if args.expert_noise and source != "scripted":
+        raise ValueError("--expert-noise perturbs the scripted expert; it needs --source scripted")
     out = Path(args.out or f"data/{task_name}.zarr")
     config = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
                         num_points=args.num_points, terminate_on_success=(source == "scripted"))
     task = make_task(task_name, robot.name, config)
     driver = _hand_driver(args, task) if source == "hand" else None  # before the store: a bad source changes nothing
     meta = dataset_metadata(task)
+    if args.expert_noise:
+        meta["expert_noise"] = args.expert_noise
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = DatasetWriter.open_or_create(out, meta)
     first_seed = args.seed
@@ -130,8 +139,9 @@ def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resu
     log_task = make_task(task_name, robot, TaskConfig(render=False)) if log else None
     t_log = 0.0
     for r in scripted_episodes(task_name, robot, config, first_seed=first_seed, episodes=n, workers=args.workers,
-                               keep_failures=args.keep_failures, on_attempt=on_attempt):
-        idx = writer.add_episode(r.frames, seed=r.seed, success=r.success, source="scripted",
+                               keep_failures=args.keep_failures, on_attempt=on_attempt, noise=args.expert_noise):
+        idx = writer.add_episode(r.frames, seed=r.seed, success=r.success,
+                                 source="scripted-noise" if args.expert_noise else "scripted",
                                  start_time=r.start_time, duration=r.duration)
         if log is not None:
             t_log = log_episode(log, log_task, r.frames, idx, r.seed, r.success, t_log) + 1.0

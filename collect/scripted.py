@@ -3,6 +3,12 @@
 Episode k uses seed ``seed + k``. Workers run episodes; the parent process is the only writer and appends results
 in seed order, so the dataset is the same whatever the number of workers. Failed episodes are skipped (and more
 seeds tried) unless failures are kept.
+
+Noise injection (``noise`` metres, DART-style): the robot executes the expert's action plus a smooth random offset
+of the TCP position (an AR(1) process with standard deviation ``noise`` and correlation 0.7 per step, drawn from the
+episode's seed), while the frame records the expert's own action. The demonstrations then visit states slightly off
+the expert's path together with the action that leads back to it — the corrections a policy needs when its own
+execution drifts.
 """
 
 from __future__ import annotations
@@ -30,25 +36,37 @@ class EpisodeResult:
     duration: float
 
 
-def run_expert_episode(task, seed: int) -> EpisodeResult:
-    """One expert episode on ``task``, recorded frame by frame."""
+NOISE_CORRELATION = 0.7
+
+
+def run_expert_episode(task, seed: int, noise: float = 0.0) -> EpisodeResult:
+    """One expert episode on ``task``, recorded frame by frame (with ``noise``, see the module docstring)."""
     obs, info = task.reset(seed=seed)
     expert = task.make_expert()
     expert.reset()
     buf = EpisodeBuffer()
     dt = 1.0 / task.config.control_hz
     success = False
+    rng = np.random.default_rng([int(seed), 7])
+    offset = np.zeros(3)
+    innovation = noise * np.sqrt(1.0 - NOISE_CORRELATION**2)
     while True:
         action = expert.act()
         buf.add(obs, action, task.steps * dt)
-        obs, _, terminated, truncated, info = task.step(action)
+        executed = action
+        if noise > 0:
+            offset = NOISE_CORRELATION * offset + rng.normal(0.0, innovation, 3)
+            executed = action.copy()
+            executed[:3] += offset
+        obs, _, terminated, truncated, info = task.step(executed)
         success = bool(info["success"])
         if terminated or truncated or expert.done:
             break
     return EpisodeResult(seed, buf.arrays(), success, buf.start_time, len(buf) * dt)
 
 
-def _worker(task_name: str, robot: str, config: TaskConfig, seeds: mp.Queue, results: mp.Queue) -> None:
+def _worker(task_name: str, robot: str, config: TaskConfig, seeds: mp.Queue, results: mp.Queue,
+            noise: float = 0.0) -> None:
     from dp3_toolkit.collect._gl import choose_gl_backend
 
     choose_gl_backend()
@@ -58,7 +76,7 @@ def _worker(task_name: str, robot: str, config: TaskConfig, seeds: mp.Queue, res
         if seed is None:
             break
         try:
-            results.put(run_expert_episode(task, seed))
+            results.put(run_expert_episode(task, seed, noise))
         except Exception as exc:  # report, do not hang the parent
             results.put(("error", seed, f"{type(exc).__name__}: {exc}"))
     task.close()
@@ -75,6 +93,7 @@ def scripted_episodes(
     keep_failures: bool = False,
     max_attempts: int | None = None,
     on_attempt: Callable[[EpisodeResult], None] | None = None,
+    noise: float = 0.0,
 ):
     """Yield `EpisodeResult`s to keep, in seed order, until ``episodes`` are kept (or attempts run out)."""
     max_attempts = max_attempts or max(episodes * 3, episodes + 10)
@@ -83,7 +102,7 @@ def scripted_episodes(
         task = make_task(task_name, robot, config)
         try:
             for k in range(max_attempts):
-                r = run_expert_episode(task, first_seed + k)
+                r = run_expert_episode(task, first_seed + k, noise)
                 if on_attempt:
                     on_attempt(r)
                 if r.success or keep_failures:
@@ -97,7 +116,7 @@ def scripted_episodes(
     ctx = mp.get_context("spawn")
     seeds: mp.Queue = ctx.Queue()
     results: mp.Queue = ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(task_name, robot, config, seeds, results), daemon=True)
+    procs = [ctx.Process(target=_worker, args=(task_name, robot, config, seeds, results, noise), daemon=True)
              for _ in range(workers)]
     for p in procs:
         p.start()

@@ -66,6 +66,35 @@ def test_parallel_workers_write_the_same_dataset(tmp_path):
             np.testing.assert_array_equal(da.load([k])[k], db.load([k])[k])
 
 
+def test_noise_injected_demonstrations_record_the_experts_own_actions():
+    """--expert-noise: the robot executes the expert's action plus a smooth TCP offset; the frame keeps the action
+    the expert chose in the state it saw, so the data holds states off the expert's path and the way back."""
+    from dp3_toolkit.collect.scripted import run_expert_episode
+    from dp3_toolkit.collect.tasks import make_task
+    from dp3_toolkit.collect.tasks.base import TaskConfig
+
+    task = make_task("lift", "gripper", TaskConfig(render=False))
+    clean = run_expert_episode(task, 3)
+    noisy = run_expert_episode(task, 3, noise=0.01)
+    again = run_expert_episode(task, 3, noise=0.01)
+    for k in noisy.frames:  # reproducible from the seed
+        np.testing.assert_array_equal(noisy.frames[k], again.frames[k])
+    assert noisy.success
+    n = min(len(clean.frames["action"]), len(noisy.frames["action"]))
+    # the measured TCP leaves the expert's path (the executed offsets accumulate in the state) ...
+    dev = np.linalg.norm(noisy.frames["state"][:n, :3] - clean.frames["state"][:n, :3], axis=1)
+    assert 0.003 < dev[5:20].mean() < 0.03
+    # ... and each recorded action is the expert's command in that state, not the executed one: replaying the
+    # recorded actions from the same start without noise retraces the clean path
+    task.reset(seed=3)
+    for a in noisy.frames["action"][:10]:
+        obs, *_ = task.step(a)
+    replay = obs["agent_pos"][:3]
+    assert np.linalg.norm(replay - clean.frames["state"][10, :3]) < np.linalg.norm(
+        noisy.frames["state"][10, :3] - clean.frames["state"][10, :3])
+    task.close()
+
+
 def test_resume_with_another_robot_or_task_is_refused(tmp_path):
     out = tmp_path / "lift.zarr"
     assert run("--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap").returncode == 0
