@@ -1,1 +1,3 @@
-"""The DP3 and Simple DP3 policy, trainer, evaluation and deployment API. Not implemented yet (issue #6)."""
+"""The DP3 / Simple DP3 policy: the network (`dp3`, `model`, `sampler`), training (`data`, `train`, `runlog`),
+checkpoints (`checkpoint`), deployment (`deploy`: one observation per control step in, actions out) and simulated
+evaluation (`evaluate`)."""

@@ -13,7 +13,8 @@ from dp3_toolkit.collect._gl import choose_gl_backend
 choose_gl_backend()
 
 from dp3_toolkit.dataset.errors import DatasetError  # noqa: E402
-from dp3_toolkit.policy.train import TrainConfig, TrainingError, train  # noqa: E402
+from dp3_toolkit.policy.errors import PolicyError  # noqa: E402
+from dp3_toolkit.policy.train import TrainConfig, train  # noqa: E402
 
 
 def _default_out(dataset: str, variant: str) -> str:
@@ -67,8 +68,11 @@ def train_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wandb", action="store_true")
     ap.add_argument("--augment-shift", type=float, default=None, metavar="M",
                     help="translate each training window's scene by a random x/y offset up to M metres (points, "
-                         "end-effector state and actions together). Default: 0.05 when the dataset's state and "
-                         "action name ee_x/ee_y, else 0; 0 = the official recipe")
+                         "end-effector state and actions together). Default: 0.05 on dp3-toolkit datasets whose "
+                         "state and action name ee_x/ee_y, else 0; 0 = the official recipe")
+    ap.add_argument("--state-min-range", type=float, default=None, metavar="R",
+                    help="normalize agent_pos channels whose range in the demos is below R as if it were R. "
+                         "Default: 0.1 on dp3-toolkit datasets, 0 (the official recipe) on others")
     ap.add_argument("--precision", choices=("fp32", "bf16", "fp16"), default="fp32",
                     help="mixed precision for forward and loss (weights, optimizer and EMA stay fp32; fp16 adds "
                          "gradient scaling); for GPUs with tensor cores")
@@ -82,7 +86,8 @@ def train_main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(epochs=args.epochs, target_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                       seed=args.seed, device=args.device, checkpoint_every=args.checkpoint_every,
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes, tensorboard=args.tensorboard,
-                      wandb=args.wandb, augment_shift=args.augment_shift, precision=args.precision)
+                      wandb=args.wandb, augment_shift=args.augment_shift, state_min_range=args.state_min_range,
+                      precision=args.precision)
     policy_cfg = {"variant": args.variant, "horizon": args.horizon, "n_obs_steps": args.n_obs_steps,
                   "n_action_steps": args.n_action_steps, "scheduler": args.scheduler,
                   "num_inference_steps": args.inference_steps}
@@ -94,7 +99,7 @@ def train_main(argv: list[str] | None = None) -> int:
         evaluate = _in_training_evaluator() if ds.attrs.get("task") in TASKS and args.eval_episodes > 0 else None
         summary = train(args.dataset, out, policy_cfg, cfg, resume=args.resume, evaluate=evaluate,
                         progress=sys.stderr.isatty() or os.environ.get("DP3_PROGRESS") == "1")
-    except (TrainingError, DatasetError, ValueError) as exc:
+    except (PolicyError, DatasetError, ValueError) as exc:
         print(f"dp3-train: error: {exc}", file=sys.stderr)
         return 1
     if int(os.environ.get("RANK", 0)) == 0:
@@ -114,6 +119,9 @@ def eval_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--video", help="write the first episode as an MP4")
+    ap.add_argument("--record", metavar="OUT.zarr",
+                    help="write every rollout as an episode of a new dataset (observations, actions, planned "
+                         "chunks) to browse with dp3-view")
     ap.add_argument("--json", help="also write the results as JSON")
     ap.add_argument("--export-onnx", help="write the denoiser as ONNX and exit")
     args = ap.parse_args(argv)
@@ -127,13 +135,16 @@ def eval_main(argv: list[str] | None = None) -> int:
             raise ValueError("--episodes and --workers must be positive")
         from dp3_toolkit.policy.evaluate import evaluate_checkpoint
 
-        r = evaluate_checkpoint(args.checkpoint, args.episodes, args.seed, args.workers, args.device, args.video)
-    except (TrainingError, DatasetError, ValueError) as exc:
+        r = evaluate_checkpoint(args.checkpoint, args.episodes, args.seed, args.workers, args.device, args.video,
+                                args.record)
+    except (PolicyError, DatasetError, ValueError) as exc:
         print(f"dp3-eval: error: {exc}", file=sys.stderr)
         return 1
     lo, hi = r["ci95"]
     print(f"{r['task']} ({r['robot']}): {r['successes']}/{r['episodes']} successful = {100 * r['success_rate']:.0f} % "
           f"(95 % CI {100 * lo:.0f}-{100 * hi:.0f} %), seeds {args.seed}-{args.seed + args.episodes - 1}")
+    if args.record:
+        print(f"recorded {r['episodes']} rollouts in {args.record} (dp3-view {args.record})")
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=2))
     return 0

@@ -17,7 +17,7 @@ operations per residual block and the scheduler's per-step Python, which dominat
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F

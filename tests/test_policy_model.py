@@ -60,6 +60,43 @@ def test_winners_only_backward_gives_the_same_gradients():
         torch.testing.assert_close(grads[True][1][n], grads[False][1][n], atol=1e-5, rtol=1e-4)
 
 
+def test_fast_training_paths_follow_the_plain_training_trajectory():
+    """Short-sequence kernels and the winners-only max-pool backward under training: 25 AdamW steps from the same
+    weights on the same batches and noise end at the same weights as the plain convolutions and full max-pool."""
+    torch.manual_seed(0)
+    base = DP3Policy(PolicyConfig(state_dim=7, action_dim=7, num_points=64))
+    rng = np.random.default_rng(0)
+    base.normalizer.fit({"action": rng.normal(size=(50, 7)), "agent_pos": rng.normal(size=(50, 7)),
+                         "point_cloud": rng.uniform(-1, 1, (50, 3))})
+    g = torch.Generator().manual_seed(1)
+    batches = [{"point_cloud": torch.rand(16, 2, 64, 3, generator=g), "agent_pos": torch.randn(16, 2, 7, generator=g),
+                "action": torch.randn(16, 4, 7, generator=g)} for _ in range(5)]
+    for b in batches:
+        b["point_cloud"][:, :, 48:] = 0.0  # zero padding, as in real clouds: tied maxima
+    final = {}
+    for fast in (False, True):
+        model_module.set_short_sequence_kernels(fast)
+        pol = copy.deepcopy(base).train()
+        opt = torch.optim.AdamW(pol.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+        noise = torch.Generator().manual_seed(2)
+        losses = []
+        for step in range(25):
+            loss = pol.compute_loss(batches[step % 5], noise)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        final[fast] = (losses, {n: p.detach().clone() for n, p in pol.named_parameters()})
+    model_module.set_short_sequence_kernels(True)
+    np.testing.assert_allclose(final[True][0], final[False][0], rtol=1e-4)
+    start = dict(base.named_parameters())
+    moved = max((p - start[n]).abs().max().item() for n, p in final[False][1].items())
+    apart = max((final[True][1][n] - p).abs().max().item() for n, p in final[False][1].items())
+    # Float reordering alone separates the runs slightly (Adam turns near-zero gradients into full-size steps):
+    # seen 8e-6 after 25 steps against 2e-3 of training movement; a wrong gradient would move them by ~lr per step.
+    assert moved > 1e-3 and apart < 0.01 * moved, (apart, moved)
+
+
 def test_normalizer_limits_mode_and_floor():
     x = np.array([[0.0, 5.0, 1.0], [2.0, 5.0, 1.00001]])
     n = Normalizer().fit({"k": x})
@@ -84,11 +121,18 @@ def test_bad_configurations_are_refused(kwargs, msg):
 
 @pytest.mark.parametrize("scheduler", ["ddim", "ddpm", "dpmsolver++"])
 def test_schedulers_sample_actions_in_range(scheduler):
+    """DDIM and DDPM clip the predicted clean sample to [-1, 1], so even an untrained network's actions stay inside
+    the demonstrations' per-channel range; DPM-Solver++ (no thresholding) is only required to be finite."""
     torch.manual_seed(0)
     pol = DP3Policy(PolicyConfig(state_dim=7, action_dim=7, num_points=64, scheduler=scheduler,
                                  num_inference_steps=10 if scheduler != "ddpm" else 100))
-    pol.normalizer.fit({"action": np.random.rand(50, 7), "agent_pos": np.random.rand(50, 7),
-                        "point_cloud": np.random.rand(50, 3)})
+    actions = np.random.default_rng(0).uniform([0, -5, 10, 0, 0, 0, 0], [1, 5, 11, 1, 1, 1, 0.08], (50, 7))
+    pol.normalizer.fit({"action": actions, "agent_pos": np.random.rand(50, 7), "point_cloud": np.random.rand(50, 3)})
     out = pol.predict_action({"point_cloud": torch.rand(3, 2, 64, 3), "agent_pos": torch.rand(3, 2, 7)})
     assert out["action"].shape == (3, 3, 7) and out["action_pred"].shape == (3, 4, 7)
-    assert torch.isfinite(out["action"]).all()
+    a = out["action_pred"].numpy()
+    assert np.isfinite(a).all()
+    if scheduler != "dpmsolver++":
+        lo, hi = actions.min(0), actions.max(0)
+        assert (a >= lo - 1e-5).all() and (a <= hi + 1e-5).all()
+        assert (a.max(axis=(0, 1)) - a.min(axis=(0, 1)) > 0.05 * (hi - lo)).all()  # not collapsed to one value

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,8 +18,10 @@ import torch
 import zarr
 
 from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
+from dp3_toolkit.policy.checkpoint import load_checkpoint
 from dp3_toolkit.policy.deploy import Policy
-from dp3_toolkit.policy.train import TrainConfig, TrainingError, load_checkpoint, train
+from dp3_toolkit.policy.errors import TrainingError
+from dp3_toolkit.policy.train import TrainConfig, train
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,17 +57,22 @@ def test_training_run_folder(lift, tmp_path):
     ck = load_checkpoint(run / "latest.pt")
     assert ck["step"] == 30 and {"model", "ema", "optimizer", "lr_scheduler", "fingerprint"} <= set(ck)
     assert ck["layout"]["action_dim"] == 7 and ck["crop_box"] and ck["camera"]["width"] == 84
-    # the deployment API: history, chunk shape, raw points
+    assert ck["point_cloud_processing"]["num_points"] == 128 and ck["fingerprint"]["episodes"] == 2
+    assert cfg["train"]["augment_shift"] == 0.05 and cfg["train"]["state_min_range"] == 0.1  # resolved defaults
+    # the deployment API: the history holds the observations it was given, in order, and a chunk is planned
+    # every Ta steps
     policy = Policy.load(run / "latest.pt", device="cpu")
     ep = open_dataset(lift).episode(0)
     policy.reset()
-    chunk = policy.act({"point_cloud": ep["point_cloud"][0], "agent_pos": ep["state"][0]})
-    assert chunk.shape == (3, 7) and np.isfinite(chunk).all()
-    assert len(policy.history) == 2
     raw = np.random.default_rng(0).uniform([0.3, -0.3, 0.0], [0.8, 0.3, 0.4], (5000, 3))
-    assert policy.act({"points": raw, "agent_pos": ep["state"][1]}).shape == (3, 7)
-    with pytest.raises(ValueError, match="agent_pos has 3 values"):
-        policy.act({"point_cloud": ep["point_cloud"][0], "agent_pos": np.zeros(3)})
+    plans = []
+    for t in range(4):
+        obs = {"point_cloud": ep["point_cloud"][t]} if t != 3 else {"points": raw}
+        action = policy.step({**obs, "agent_pos": ep["state"][t]})
+        assert action.shape == (7,) and np.isfinite(action).all()
+        plans.append(policy.chunk_step)
+    assert plans == [0, 1, 2, 0]
+    assert [h["agent_pos"].tolist() for h in policy.history] == [ep["state"][2].tolist(), ep["state"][3].tolist()]
 
 
 def _weights(path):
@@ -103,8 +111,6 @@ def test_refusals(lift, tmp_path):
     r = _train(str(empty), "--out", str(tmp_path / "e"), *FAST)
     assert r.returncode == 1 and "DP3 needs data/point_cloud, data/state and data/action" in r.stderr
     nan = tmp_path / "nan.zarr"
-    import shutil
-
     shutil.copytree(lift, nan)
     root = zarr.open_group(str(nan), mode="r+")
     root["data"]["state"][5, 2] = np.nan
@@ -121,6 +127,17 @@ def test_refusals(lift, tmp_path):
     w.add_episode(ep)
     r = _train(str(other), "--out", str(run), "--resume", *FAST)
     assert r.returncode == 1 and "different dataset layout" in r.stderr
+    # resuming on the same layout with other data (an episode more) is refused, with what changed
+    grown = tmp_path / "grown.zarr"
+    shutil.copytree(lift, grown)
+    w = DatasetWriter.open_or_create(grown, ds.attrs)
+    w.add_episode(ds.episode(0), seed=7)
+    run2 = tmp_path / "run2"
+    assert _train(str(lift), "--out", str(run2), "--steps", "5", *FAST).returncode == 0
+    before = (run2 / "latest.pt").read_bytes()
+    r = _train(str(grown), "--out", str(run2), "--resume", *FAST)
+    assert r.returncode == 1 and "changed since" in r.stderr and "2 → 3 episodes" in r.stderr, r.stderr
+    assert "another --out" in r.stderr and (run2 / "latest.pt").read_bytes() == before
     r = _train(str(lift), "--out", str(run), *FAST)
     assert r.returncode == 1 and "already holds a run" in r.stderr
     r = subprocess.run([str(BIN / "dp3-eval"), str(tmp_path / "missing.pt")], capture_output=True, text=True)
@@ -155,41 +172,70 @@ def test_eval_cli_workers_video_and_onnx(lift, tmp_path):
     np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-4)
 
 
-def test_ddp_with_two_cpu_processes(lift, tmp_path):
+def test_ddp_with_two_cpu_processes_on_any_dataset_size(lift, tmp_path):
+    """Two gloo ranks on a dataset whose window count is not a multiple of batch × world: every rank takes part in
+    every all-reduce (a rank with an empty last batch used to skip it and leave the other waiting forever)."""
+    from dp3_toolkit.policy.train import epoch_shard
+
+    ds = open_dataset(lift)
+    batch = 16
+    # windows per episode: L − H + (To − 1) + (Ta − 1) + 1 = L at the paper's H = 4, To = 2, Ta = 3. Cut the second
+    # episode so that the total is 1 more than a multiple of batch × world: one rank's last batch would be empty
+    # without the wrap-around.
+    first = ds.episode(0)
+    n0 = len(first["action"])
+    cut = (2 * batch + 1 - n0) % (2 * batch)
+    assert 4 <= cut <= len(ds.episode(1)["action"])
+    second = {k: v[:cut] for k, v in ds.episode(1).items()}
+    data = tmp_path / "odd.zarr"
+    w = DatasetWriter.create(data, ds.attrs)
+    w.add_episode(first, seed=0)
+    w.add_episode(second, seed=1)
+    n_windows = n0 + cut
+    assert n_windows % (2 * batch) == 1
+    shards = [epoch_shard(n_windows, 0, 0, r, 2) for r in (0, 1)]
+    assert len(shards[0]) == len(shards[1]) and set(np.concatenate(shards)) == set(range(n_windows))
     run = tmp_path / "ddp"
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
-                        "29561", str(BIN / "dp3-train"), str(lift), "--out", str(run), "--steps", "6",
+                        "29561", str(BIN / "dp3-train"), str(data), "--out", str(run), "--epochs", "2",
                         "--device", "cpu", "--checkpoint-every", "3", *FAST],
-                       capture_output=True, text=True, timeout=600, env={**os.environ, "DP3_PROGRESS": "0",
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "DP3_PROGRESS": "0",
                                                                          "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.count("trained") == 1  # rank 0 reports
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["world_size"] == 2
+    assert cfg["world_size"] == 2 and cfg["train"]["steps_per_epoch"] == -(-((n_windows + 1) // 2) // batch)
     ck = load_checkpoint(run / "latest.pt")
-    assert ck["step"] > 0 and ck["step"] == cfg["train"]["total_steps"]
+    assert ck["step"] == cfg["train"]["total_steps"] == 2 * cfg["train"]["steps_per_epoch"]
 
 
 def test_translation_augmentation_moves_points_state_and_actions_together(lift, tmp_path):
+    from dp3_toolkit.policy.data import TrainingData
     from dp3_toolkit.policy.dp3 import PolicyConfig
-    from dp3_toolkit.policy.train import AUTO_SHIFT, TrainingData
+    from dp3_toolkit.policy.train import AUTO_SHIFT, recipe_defaults
     from tests.helpers import META, episode
 
     ds = open_dataset(lift)
+    assert recipe_defaults(ds)["augment_shift"] == AUTO_SHIFT
     pc = PolicyConfig(state_dim=7, action_dim=7, num_points=128)
     plain = TrainingData(ds, pc, torch.device("cpu"), shift=0.0)
-    auto = TrainingData(ds, pc, torch.device("cpu"), shift=None)
-    assert auto.shift == AUTO_SHIFT and auto.shift_channels == {"point_cloud": [0, 1], "agent_pos": [0, 1],
-                                                                "action": [0, 1]}
+    auto = TrainingData(ds, pc, torch.device("cpu"), shift=AUTO_SHIFT)
+    assert auto.shift_channels == {"point_cloud": [0, 1], "agent_pos": [0, 1], "action": [0, 1]}
     windows = np.arange(0, 40, 3)
     a = plain.batch(windows)
     b = auto.batch(windows, np.random.default_rng(0))
-    d = b["point_cloud"][:, 0, 0, :2] - a["point_cloud"][:, 0, 0, :2]  # each window's offset
+    real = a["point_cloud"].ne(0).any(-1)  # (B, To, N): points that are not zero padding
+    assert (~real).any() and real.any()  # 128 points from an 84×84 view: the clouds are padded
+    first = real[:, 0].float().argmax(-1)  # a real point of each window's first frame
+    d = b["point_cloud"][torch.arange(len(windows)), 0, first, :2] - a["point_cloud"][torch.arange(len(windows)), 0,
+                                                                                         first, :2]
     assert d.abs().max() <= AUTO_SHIFT and d.abs().max() > 0.01 and len(set(d[:, 0].tolist())) == len(windows)
     for key in ("point_cloud", "agent_pos", "action"):
         diff = b[key] - a[key]
-        assert torch.allclose(diff[..., :2], d.view(-1, *([1] * (diff.dim() - 2)), 2).expand_as(diff[..., :2]),
-                              atol=1e-6), key
+        want = d.view(-1, *([1] * (diff.dim() - 2)), 2).expand_as(diff[..., :2])
+        if key == "point_cloud":
+            want = want * real[..., None]  # padding stays at the origin, as deployment leaves it
+        assert torch.allclose(diff[..., :2], want, atol=1e-6), key
         assert torch.equal(diff[..., 2:], torch.zeros_like(diff[..., 2:])), key  # z, rotation, gripper untouched
     fit = auto.normalizer_data()["action"]
     assert fit[:, 0].min() == pytest.approx(plain.arrays["action"][:, 0].min() - AUTO_SHIFT)
@@ -198,8 +244,8 @@ def test_translation_augmentation_moves_points_state_and_actions_together(lift, 
     w = DatasetWriter.create(other, META)
     w.add_episode(episode(0), seed=0)
     ods = open_dataset(other)
+    assert recipe_defaults(ods)["augment_shift"] == 0.0
     opc = PolicyConfig(state_dim=7, action_dim=7, num_points=64)
-    assert TrainingData(ods, opc, torch.device("cpu"), shift=None).shift == 0.0
     with pytest.raises(TrainingError, match="ee_x/ee_y"):
         TrainingData(ods, opc, torch.device("cpu"), shift=0.05)
 

@@ -63,6 +63,9 @@ def test_server_side_scene_and_navigation(recorded):
         assert viewer.episode_index == 1 and viewer.frame_index == 0 and viewer.episode_dd.value == viewer.labels[1]
         handle, names = viewer.plots["action"]
         assert len(names) == 7 and len(handle.data) == 1 + 7 + 1 and len(handle.data[0]) == viewer.length
+        # the time axis is the episode's seconds (frame k at k / control_hz), not a calendar date
+        np.testing.assert_allclose(handle.data[0], np.arange(viewer.length) / 10.0, atol=1e-9)
+        assert handle.scales["x"]["time"] is False and handle.axes[0]["label"] == "time (s)"
         viewer.toggle_play()
         time.sleep(0.5)
         assert viewer.frame_index > 0  # playback advances
@@ -106,6 +109,64 @@ def test_page_renders_cloud_and_panel_in_headless_chromium(recorded, tmp_path):
         assert (panel.min(axis=2) < 200).mean() > 0.05
     finally:
         browser.close()
+        viewer.stop()
+        server.stop()
+
+
+def test_policy_plans_are_drawn_beside_the_recorded_actions(recorded, tmp_path):
+    """--policy CHECKPOINT: the chunk planned at the current frame (from the same observation window deployment
+    builds) in 3-D and in the action plot; a rollout recorded by dp3-eval --record shows its executed chunks."""
+    from dp3_toolkit.dataset.store import open_dataset
+    from dp3_toolkit.policy.deploy import Policy
+    from dp3_toolkit.policy.train import TrainConfig, train
+
+    train(str(recorded), tmp_path / "run", cfg=TrainConfig(target_steps=2, batch_size=16, eval_episodes=0,
+                                                         device="cpu"), progress=False)
+    ckpt = tmp_path / "run" / "latest.pt"
+    server, viewer, url = serve(str(recorded), port=_port(), policy=str(ckpt))
+    try:
+        assert {"/plan/planned", "/plan/recorded"} <= _nodes(server)
+        viewer.show_frame(5)
+        ep = open_dataset(recorded).episode(0)
+        ref = Policy.load(ckpt, device="cpu")
+        ref.reset()
+        ref.seed(0)
+        for s in (4, 5):
+            ref.observe({"point_cloud": ep["point_cloud"][s], "agent_pos": ep["state"][s]})
+        ref.plan()
+        np.testing.assert_allclose(viewer.last_plan, ref.last_plan, atol=1e-6)  # the window of frames 4 and 5
+        np.testing.assert_allclose(viewer.plan_path.points[:, 0], ref.last_plan[:-1, :3], atol=1e-6)
+        np.testing.assert_allclose(viewer.recorded_path.points[:, 0], ep["action"][4:7, :3], atol=1e-6)
+        handle, names = viewer.plots["action"]
+        planned = np.asarray(handle.data[1 + len(names) + 1])  # "planned ee_x"
+        assert np.isnan(planned[:4]).all() and not np.isnan(planned[4:8]).any() and np.isnan(planned[8:]).all()
+        np.testing.assert_allclose(planned[4:8], ref.last_plan[:, 0], atol=1e-6)
+    finally:
+        viewer.stop()
+        server.stop()
+    with pytest.raises(ViewerError, match="--policy"):
+        serve(str(_official(tmp_path)), port=_port(), policy=str(ckpt))
+    # a recorded rollout: the chunk in effect at each frame comes from data/plan
+    rec = tmp_path / "rollouts.zarr"
+    r = subprocess.run([str(BIN / "dp3-eval"), str(ckpt), "--episodes", "1", "--record", str(rec), "--device", "cpu"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    ds = open_dataset(rec)
+    assert ds.n_episodes == 1 and ds.episode_info(0).source == "policy" and ds.episode_info(0).seed == 0
+    plans, index = ds.episode(0)["plan"], ds.episode(0)["plan_index"]
+    assert index[:7].tolist() == [0, 1, 2, 0, 1, 2, 0] and plans.shape[1:] == (4, 7)
+    assert (plans[1] == plans[0]).all() and not (plans[3] == plans[0]).all()  # one chunk per Ta = 3 steps
+    # the executed action of step k is entry To − 1 + plan_index of the chunk in effect
+    acts = ds.episode(0)["action"]
+    np.testing.assert_allclose(acts[:6], plans[np.arange(6), 1 + index[:6]], atol=1e-6)
+    server, viewer, url = serve(str(rec), port=_port())
+    try:
+        viewer.show_frame(4)  # planned at frame 3: values for frames 2..5
+        np.testing.assert_allclose(viewer.last_plan, plans[3], atol=1e-6)
+        handle, names = viewer.plots["action"]
+        planned = np.asarray(handle.data[1 + len(names) + 1])
+        assert not np.isnan(planned[2:6]).any() and np.isnan(planned[6:]).all()
+    finally:
         viewer.stop()
         server.stop()
 

@@ -4,7 +4,13 @@ Opening is lazy: only metadata and ``episode_ends`` are read, then the selected 
 one read per key, so frame changes during playback cost no storage access. The scene shows the frame's cloud
 (coloured by height or stored RGB), the crop box and camera frustum from the metadata, and the robot posed by the
 recorded joint state when the dataset names a built-in robot; the panel shows the depth (and RGB) image and plots
-of state and action over the episode with a marker at the current frame.
+of state and action over the episode (time in seconds) with a marker at the current frame.
+
+Planned chunks: with a checkpoint (``dp3-view DATASET --policy CHECKPOINT``) the viewer asks the policy for the chunk
+it would plan at the current frame — from that frame's observation window, exactly as deployment builds it — and
+draws it beside the recorded actions: the planned TCP path (orange) and the recorded actions' TCP path over the same
+frames (green) in 3-D, and dashed planned values in the action plot. Rollouts recorded by ``dp3-eval --record``
+carry the chunk each step executed (``data/plan``), which is drawn the same way without a checkpoint.
 
 Hotkeys (chosen not to clash with the viewer's W/A/S/D/Q/E and arrow camera keys): N next frame, P previous
 frame, space play/pause, J / K previous / next episode.
@@ -57,11 +63,25 @@ class RobotPoser:
         return self.data
 
 
+def _polyline(points: np.ndarray) -> np.ndarray:
+    """(K, 3) points → the (K − 1, 2, 3) line segments joining them in order."""
+    p = np.asarray(points, np.float32)
+    return np.stack([p[:-1], p[1:]], axis=1)
+
+
 class DatasetViewer:
-    def __init__(self, dataset: Dataset, server: viser.ViserServer) -> None:
+    def __init__(self, dataset: Dataset, server: viser.ViserServer, policy: Any = None) -> None:
+        """``policy``: an optional `dp3_toolkit.policy.deploy.Policy` whose planned chunks are drawn."""
         self.ds = dataset
         self.server = server
         self.attrs = dataset.attrs
+        self.policy = policy
+        action_names = list(self.attrs.get("action_names") or [])
+        self.ee = [action_names.index(n) for n in ("ee_x", "ee_y", "ee_z")] if {"ee_x", "ee_y", "ee_z"} <= set(
+            action_names) else None
+        self.has_plans = policy is not None or "plan" in dataset.keys
+        self.plan_obs_steps = int(policy.config.n_obs_steps if policy is not None
+                                  else self.attrs.get("plan_n_obs_steps") or 2)
         self.episode_index = 0
         self.frame_index = 0
         self.playing = False
@@ -85,6 +105,15 @@ class DatasetViewer:
         if robot in list_robots() and "joint_pos" in dataset.keys and self.attrs.get("joint_names"):
             self.poser = RobotPoser(robot, list(self.attrs["joint_names"]))
             self.robot_view = MujocoView(server, self.poser.model, root="/robot", opacity=0.6)
+        self.plan_path = self.recorded_path = None
+        if self.has_plans and self.ee is not None:
+            h = int(policy.config.horizon if policy is not None else dataset.data["plan"].shape[1])
+            zeros = np.zeros((h - 1, 2, 3), np.float32)
+            self.plan_path = server.scene.add_line_segments("/plan/planned", zeros, colors=(255, 120, 0),
+                                                            thickness=4.0, thickness_units="screen")
+            self.recorded_path = server.scene.add_line_segments("/plan/recorded", zeros, colors=(30, 170, 60),
+                                                                thickness=4.0, thickness_units="screen")
+        self.last_plan: np.ndarray | None = None
         self._build_gui()
         self.select_episode(0)
 
@@ -130,13 +159,18 @@ class DatasetViewer:
         for key in ("state", "action"):
             if key in self.ds.keys:
                 names = self.attrs.get(f"{key}_names") or [f"{key}_{i}" for i in range(self.ds.data[key].shape[1])]
+                planned = key == "action" and self.has_plans
+                series = [uplot.Series(label="t (s)"),
+                          *[uplot.Series(label=n, stroke=_COLORS[i % len(_COLORS)], width=1)
+                            for i, n in enumerate(names)],
+                          uplot.Series(label="now", stroke="red", width=0, points={"show": True, "size": 9})]
+                if planned:
+                    series += [uplot.Series(label=f"planned {n}", stroke=_COLORS[i % len(_COLORS)], width=2,
+                                            dash=(4, 3)) for i, n in enumerate(names)]
                 self.plots[key] = (gui.add_uplot(
-                    data=(np.zeros(2), *[np.zeros(2)] * (len(names) + 1)),
-                    series=(uplot.Series(label="frame"),
-                            *[uplot.Series(label=n, stroke=_COLORS[i % len(_COLORS)], width=1)
-                              for i, n in enumerate(names)],
-                            uplot.Series(label="now", stroke="red", width=0, points={"show": True, "size": 9})),
-                    title=key, aspect=1.6), names)
+                    data=tuple(np.zeros(2) for _ in series), series=tuple(series), title=key, aspect=1.6,
+                    scales={"x": uplot.Scale(time=False, auto=True)},  # seconds, not calendar dates
+                    axes=(uplot.Axis(label="time (s)"), uplot.Axis())), names)
         gui.add_markdown("**Keys**: `N` next frame · `P` previous frame · `space` play/pause · "
                          "`J`/`K` previous/next episode")
         for label, hotkey, fn in (("Next frame", "N", lambda: self.step_frame(1)),
@@ -181,6 +215,10 @@ class DatasetViewer:
             self._plot_series = {}
             for key, (_handle, _names) in self.plots.items():
                 self._plot_series[key] = [self.frames[key][:, d].astype(np.float64) for d in range(len(_names))]
+            hz = float(self.attrs.get("control_hz") or 10.0)
+            ts = self.frames.get("timestamp")
+            self._time = (np.asarray(ts, np.float64) - float(ts[0]) if ts is not None and len(ts)
+                          else np.arange(n, dtype=np.float64) / hz)
             self.show_frame(0)
 
     def step_episode(self, d: int) -> None:
@@ -209,18 +247,51 @@ class DatasetViewer:
                     self.depth_img.image = depth_to_rgb(f["depth"])
                 if self.rgb_img is not None:
                     self.rgb_img.image = np.asarray(f["img"], np.uint8)
-                x = np.arange(self.length, dtype=np.float64)
+                plan = self._plan(t) if self.has_plans else None
                 for key, (handle, _names) in self.plots.items():
                     series = self._plot_series[key]
                     now = np.full(self.length, np.nan)
                     now[t] = max(s[t] for s in series)
-                    handle.data = (x, *series, now)
+                    extra = []
+                    if key == "action" and self.has_plans:
+                        extra = [np.full(self.length, np.nan) for _ in series]
+                        if plan is not None:
+                            values, frames = plan
+                            keep = (frames >= 0) & (frames < self.length)
+                            for d, s in enumerate(extra):
+                                s[frames[keep]] = values[keep, d]
+                    handle.data = (self._time, *series, now, *extra)
+                if plan is not None and self.plan_path is not None:
+                    values, frames = plan
+                    recorded = self.frames["action"][np.clip(frames, 0, self.length - 1)][:, self.ee]
+                    self.plan_path.points = _polyline(values[:, self.ee])
+                    self.recorded_path.points = _polyline(recorded)
             e = self.ds.episode_info(self.episode_index)
             ts = f.get("timestamp")
             when = f" · t = {float(ts):.2f} s" if ts is not None else ""
             self.info_md.content = (f"episode {e.index} · frame {t + 1}/{self.length}{when} · seed {e.seed} · "
                                     f"{'success' if e.success else 'failed'} · {e.source or 'unknown source'} · "
                                     f"{self.cloud.count} points")
+
+    def _plan(self, t: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The chunk planned at frame ``t`` (the policy's, or the recorded one in effect) and the frames its (H, Da)
+        values belong to: value j is for frame ``plan_frame − (To − 1) + j`` (may lie outside the episode)."""
+        to = self.plan_obs_steps
+        if self.policy is not None:
+            p = self.policy
+            p.reset()
+            p.seed(0)
+            for s in range(max(0, t - to + 1), t + 1):  # the observation window deployment would hold at frame t
+                p.observe({"point_cloud": self.frames["point_cloud"][s], "agent_pos": self.frames["state"][s]})
+            p.plan()
+            values, planned_at = p.last_plan, t
+        elif "plan" in self.frames:
+            values = np.asarray(self.frames["plan"][t], np.float64)
+            planned_at = t - int(self.frames["plan_index"][t]) if "plan_index" in self.frames else t
+        else:
+            return None
+        self.last_plan = values
+        return values, planned_at - (to - 1) + np.arange(len(values))
 
     def play_loop(self) -> None:
         """Advance frames while playing, at the dataset's control rate times the chosen speed."""

@@ -1,4 +1,6 @@
-"""``dp3-view DATASET [--port 8080] [--host 127.0.0.1]``: serve the dataset viewer until stopped (Ctrl-C)."""
+"""``dp3-view DATASET [--port 8080] [--host 127.0.0.1] [--policy CHECKPOINT]``: serve the dataset viewer until
+stopped (Ctrl-C); with a checkpoint, the chunk the policy would plan at each frame is drawn beside the recorded
+actions."""
 
 from __future__ import annotations
 
@@ -30,7 +32,26 @@ def check_port(host: str, port: int) -> None:
             raise ViewerError(f"port {port} on {host} is in use ({exc.strerror}); choose another with --port") from exc
 
 
-def serve(path: str, host: str = "127.0.0.1", port: int = 8080, storage_options: dict | None = None):
+def load_policy(checkpoint: str, ds):
+    """The checkpoint as a CPU `Policy`, refused unless it takes this dataset's clouds, state and actions."""
+    from dp3_toolkit.policy.deploy import Policy
+    from dp3_toolkit.policy.errors import PolicyError
+
+    try:
+        policy = Policy.load(checkpoint, device="cpu")
+        policy.check_layout(ds.attrs.get("state_names") or [], ds.attrs.get("action_names") or [],
+                            where=f"dataset {ds.path}")
+    except PolicyError as exc:
+        raise ViewerError(f"--policy {checkpoint}: {exc}") from exc
+    n = int(ds.data["point_cloud"].shape[1]) if "point_cloud" in ds.keys else None
+    if n != policy.config.num_points:
+        raise ViewerError(f"--policy {checkpoint} takes {policy.config.num_points}-point clouds; {ds.path} holds "
+                          f"{n}-point clouds")
+    return policy
+
+
+def serve(path: str, host: str = "127.0.0.1", port: int = 8080, storage_options: dict | None = None,
+          policy: str | None = None):
     """Open the dataset and start the viewer; returns (server, viewer, url). The caller keeps it running."""
     import viser
 
@@ -39,9 +60,10 @@ def serve(path: str, host: str = "127.0.0.1", port: int = 8080, storage_options:
     ds = open_dataset(path, storage_options)
     if ds.n_episodes == 0:
         raise ViewerError(f"{path}: the dataset has no episodes to show; record some with dp3-collect first")
+    planner = load_policy(policy, ds) if policy else None
     check_port(host, port)
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    viewer = DatasetViewer(ds, server)
+    viewer = DatasetViewer(ds, server, policy=planner)
     threading.Thread(target=viewer.play_loop, daemon=True).start()
     return server, viewer, f"http://{host}:{server.get_port()}"
 
@@ -51,9 +73,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("dataset")
     ap.add_argument("--port", type=int, default=8080)
     ap.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0 to share on the network)")
+    ap.add_argument("--policy", metavar="CHECKPOINT",
+                    help="draw the chunk this checkpoint would plan at each frame beside the recorded actions")
     args = ap.parse_args(argv)
     try:
-        server, viewer, url = serve(args.dataset, args.host, args.port)
+        server, viewer, url = serve(args.dataset, args.host, args.port, policy=args.policy)
     except (DatasetError, ViewerError) as exc:
         print(f"dp3-view: error: {exc}", file=sys.stderr)
         return 1
