@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Success of Simple DP3 with 10 scripted demos per built-in task: collect → dp3-train (1500 steps) → dp3-eval on 20
 # unseen scenes (seeds 1000–1019). Usage: bash bench/learning.sh [OUT_DIR] [task:robot ...]
-# Extra dp3-train options go in DP3_TRAIN_ARGS (e.g. "--augment-shift 0" for the official recipe). SEED=s (default
+# Extra dp3-train options go in DP3_TRAIN_ARGS (e.g. "--augment-shift 0" for the official recipe), extra
+# dp3-collect options in DP3_COLLECT_ARGS (e.g. "--expert-noise 0.01"). SEED=s (default
 # 0) records the demos with seeds 100·s … 100·s+9 and trains with seed s; the evaluation scenes stay 1000–1019.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -13,11 +14,11 @@ for t in "${tasks[@]}"; do
   task=${t%%:*}; robot=${t##*:}; d="$out/$task"
   rm -rf "$d"; mkdir -p "$d"
   "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes 10 --num-points 512 --seed $((100 * seed)) \
-    --out "$d/data.zarr" --no-mcap > "$d/log" 2>&1
+    --out "$d/data.zarr" --no-mcap ${DP3_COLLECT_ARGS:-} > "$d/log" 2>&1
   start=$(date +%s)
   # shellcheck disable=SC2086
   "$bin/dp3-train" "$d/data.zarr" --out "$d/run" --steps 1500 --eval-episodes 0 --seed "$seed" ${DP3_TRAIN_ARGS:-} >> "$d/log" 2>&1
   wall=$(($(date +%s) - start))
   "$bin/dp3-eval" "$d/run/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$d/eval.json" >> "$d/log" 2>&1
-  echo "| $task | $robot | seed $seed ${DP3_TRAIN_ARGS:-} | $(tail -1 "$d/log" | sed 's/.*: //') | ${wall} s |"
+  echo "| $task | $robot | seed $seed ${DP3_COLLECT_ARGS:-} ${DP3_TRAIN_ARGS:-} | $(tail -1 "$d/log" | sed 's/.*: //') | ${wall} s |"
 done
