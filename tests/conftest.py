@@ -16,3 +16,20 @@ def shared() -> Path:
     if not SHARED.is_dir():
         pytest.skip("../shared is not present")
     return SHARED
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Under CI=true a skipped test fails the run: CI's set-up installs everything every test needs (../shared,
+    Chromium, the zarr 2.12, MediaPipe and wheel environments, onnxruntime), so a skip there means something broke."""
+    import os
+
+    if os.environ.get("CI", "").lower() != "true":
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter else []
+    if skipped:
+        reporter.write_line(f"CI=true: {len(skipped)} test(s) skipped; a skip in CI is a failure:", red=True)
+        for rep in skipped:
+            reason = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else str(rep.longrepr)
+            reporter.write_line(f"  {rep.nodeid}: {reason}")
+        session.exitstatus = 1
