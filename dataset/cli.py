@@ -114,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace, progress) -> int:
+    for path in {getattr(args, "dataset", None), getattr(args, "out", None), *(getattr(args, "inputs", None) or [])}:
+        for note in tools.recover_interrupted(path) if path else []:
+            print(f"dp3-dataset: {note}", file=sys.stderr)
     if args.verb == "info":
         d = tools.info(open_dataset(args.dataset))
         if args.json:

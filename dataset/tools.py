@@ -170,6 +170,41 @@ def _sibling(path: str, tag: str) -> str:
     return str(p.with_name(f"{p.name}.{tag}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"))
 
 
+def recover_interrupted(path: str | os.PathLike) -> list[str]:
+    """Clean up after a rewrite (delete, merge, reprocess) that was killed: remove the half-built
+    ``DATASET.tmp-*`` folders whose process is gone, and if the kill fell between the two renames of a swap (the
+    dataset moved to its backup, the new copy not yet in place) put the backup — the original — back. Returns one
+    line per action, for the user. Folders of a rewrite still running are left alone."""
+    p = Path(str(path))
+    if "://" in str(path) or not p.parent.is_dir():
+        return []
+    notes: list[str] = []
+
+    def dead(sibling: Path) -> bool:
+        try:
+            pid = int(sibling.name.rsplit("-", 1)[1])
+        except (IndexError, ValueError):
+            return False
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:
+            return False
+        return False
+
+    tmps = sorted(s for s in p.parent.glob(f"{p.name}.tmp-*") if dead(s))
+    if not p.exists() and tmps:
+        baks = sorted(s for s in p.parent.glob(f"{p.name}.bak-*") if dead(s))
+        if baks:
+            os.replace(baks[-1], p)
+            notes.append(f"restored {p} from {baks[-1].name}: a rewrite was interrupted between its two renames")
+    for s in tmps:
+        shutil.rmtree(s, ignore_errors=True)
+        notes.append(f"removed {s.name}, left beside {p.name} by an interrupted rewrite (the dataset is intact)")
+    return notes
+
+
 def _build_beside(path: str, build: Callable[[str], None]) -> str:
     """Build a store in a temporary folder beside ``path`` (removed again if building fails); returns it."""
     tmp = _sibling(path, "tmp")

@@ -83,6 +83,7 @@ class HandRetargeter:
         full[self._qadr] = q0
         self.configuration.update(full)
         self.q = q0.copy()
+        self.q_solved = q0.copy()
         self.output = q0.copy()
         self.started = False
         self.projected = np.zeros(self.n_thumb, dtype=bool)
@@ -154,7 +155,8 @@ class HandRetargeter:
             conf.integrate_inplace(vel, step_dt)
             if np.abs(vel).max() * step_dt < cfg.step_tol:  # converged: the last step barely moved
                 break
-        q = np.clip(conf.q[self._qadr], self.lower, self.upper)
+        self.q_solved = conf.q[self._qadr].copy()  # the QP's own solution, before the safety clip below
+        q = np.clip(self.q_solved, self.lower, self.upper)
         self.q = q
         a = 1.0 if first or cfg.method == "position" else cfg.low_pass
         self.output = self.output + a * (q - self.output)

@@ -2,7 +2,8 @@
 
 - **fingertip-vector error** (mm): ‖robot wrist→tip − scale·human wrist→tip‖ per fingertip, in the palm frame;
 - **pinch distance** (mm): the robot's thumb–finger tip distance on frames where the human pinches (< 3 cm);
-- **joint-limit violations**: output joint values outside the model's ranges (any amount), counted;
+- **joint-limit violations**: joint values of the solver's own solutions (before the retargeter's final safety clip)
+  more than 1e-6 rad outside the model's ranges, counted — what the QP's limit constraints achieve;
 - **jitter** (rad): mean |Δq| between consecutive outputs, over joints and frames;
 - **rate**: solves per second, single-threaded, from the measured solve time alone.
 """
@@ -64,9 +65,10 @@ def pinch_distances(hand: HandRetargeter, frames: Sequence[HandFrame], outputs: 
     return np.array(out)
 
 
-def limit_violations(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> int:
+def limit_violations(q: np.ndarray, lower: np.ndarray, upper: np.ndarray, tol: float = 1e-6) -> int:
+    """Joint values more than ``tol`` rad outside their limits."""
     q = np.asarray(q)
-    return int(((q < lower) | (q > upper)).sum())
+    return int(((q < lower - tol) | (q > upper + tol)).sum())
 
 
 def jitter(q: np.ndarray) -> float:
@@ -77,7 +79,7 @@ def jitter(q: np.ndarray) -> float:
 def evaluate(hand: HandRetargeter, frames: Sequence[HandFrame]) -> RetargetMetrics:
     """Retarget ``frames`` from a fresh start and measure the result (solve time measured per frame)."""
     hand.reset()
-    outputs, spent = [], 0.0
+    outputs, solved, spent = [], [], 0.0
     prev_t = None
     for f in frames:
         dt = None if prev_t is None else f.t - prev_t
@@ -85,6 +87,8 @@ def evaluate(hand: HandRetargeter, frames: Sequence[HandFrame]) -> RetargetMetri
         t0 = time.perf_counter()
         outputs.append(hand.step(f.landmarks, dt, f.handedness))
         spent += time.perf_counter() - t0
+        if f.landmarks is not None:
+            solved.append(hand.q_solved)
     q = np.array(outputs)
     err = vector_errors(hand, frames, q) * 1000
     pinch = pinch_distances(hand, frames, q) * 1000
@@ -93,6 +97,7 @@ def evaluate(hand: HandRetargeter, frames: Sequence[HandFrame]) -> RetargetMetri
         vector_error_mm_mean=float(err.mean()) if err.size else float("nan"),
         vector_error_mm_p95=float(np.percentile(err, 95)) if err.size else float("nan"),
         pinch_frames=int(pinch.size), pinch_distance_mm_mean=float(pinch.mean()) if pinch.size else float("nan"),
-        limit_violations=limit_violations(q, hand.lower, hand.upper), jitter_rad=jitter(q),
+        limit_violations=limit_violations(np.array(solved).reshape(-1, len(hand.lower)), hand.lower, hand.upper),
+        jitter_rad=jitter(q),
         solves_per_s=len(frames) / spent if spent > 0 else float("inf"),
     )

@@ -61,9 +61,9 @@ def test_parallel_workers_write_the_same_dataset(tmp_path):
     r = run("--source", "scripted", "--episodes", "3", "--workers", "2", "--out", str(b), "--no-mcap")
     assert r.returncode == 0, r.stderr
     da, db = open_dataset(a), open_dataset(b)
-    for k in da.keys:
-        if k != "timestamp":
-            np.testing.assert_array_equal(da.load([k])[k], db.load([k])[k])
+    assert da.keys == db.keys and "timestamp" in da.keys
+    for k in da.keys:  # timestamps too: they are control steps × period, not wall-clock time
+        np.testing.assert_array_equal(da.load([k])[k], db.load([k])[k])
 
 
 def test_noise_injected_demonstrations_record_the_experts_own_actions():

@@ -85,6 +85,43 @@ def test_delete_dry_run_then_yes_keeps_a_backup(store, capsys):
     _same(backups[0], snap)
 
 
+def test_a_killed_delete_leaves_nothing_behind_for_the_next_verb(tmp_path):
+    """kill -9 of `dp3-dataset delete` while it builds the replacement: the dataset is intact, and the next verb on
+    it removes the half-built DATASET.tmp-* (saying so); a kill between the two renames of the swap is undone."""
+    import os
+    import signal
+    import time
+
+    path = tmp_path / "big.zarr"
+    w = DatasetWriter.create(path, META)
+    for s in range(60):
+        w.add_episode(episode(s, 40), seed=s)
+    snap = _snapshot(path)
+    proc = subprocess.Popen([str(BIN / "dp3-dataset"), "delete", str(path), "0", "--yes"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while time.time() < deadline and not list(tmp_path.glob("big.zarr.tmp-*/data")):
+        time.sleep(0.01)
+    time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert list(tmp_path.glob("big.zarr.tmp-*")), "the kill came too late to test anything"
+    _same(path, snap)
+    r = subprocess.run([str(BIN / "dp3-dataset"), "info", str(path)], capture_output=True, text=True)
+    assert r.returncode == 0 and "removed big.zarr.tmp-" in r.stderr and "interrupted rewrite" in r.stderr
+    assert not list(tmp_path.glob("big.zarr.tmp-*"))
+    _same(path, snap)
+    # between the renames: the dataset is at its backup name and the new copy is still the tmp folder
+    dead = subprocess.run(["true"]).returncode or proc.pid  # a process id that no longer runs
+    bak, tmp = tmp_path / f"big.zarr.bak-20260101-000000-{dead}", tmp_path / f"big.zarr.tmp-20260101-000000-{dead}"
+    os.replace(path, bak)
+    shutil.copytree(bak, tmp)
+    r = subprocess.run([str(BIN / "dp3-dataset"), "validate", str(path)], capture_output=True, text=True)
+    assert r.returncode == 0 and f"restored {path} from {bak.name}" in r.stderr, r.stderr
+    assert not tmp.exists() and not bak.exists()
+    _same(path, snap)
+
+
 def test_delete_refuses_bad_indices_and_changes_nothing(store, capsys):
     snap = _snapshot(store)
     assert main(["delete", str(store), "1", "7", "--yes"]) == 1

@@ -9,7 +9,8 @@ import torch
 from dp3_toolkit.policy import model as model_module
 from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig, load_official_state_dict
 
-ATOL = RTOL = 1e-5
+# The largest difference measured is 1.1e-6 (UNet outputs); README.md states the same bound.
+ATOL, RTOL = 2e-6, 1e-6
 MODELS = [("simple_dp3", "simple_dp3", None), ("dp3_small", "dp3", (32, 64, 128))]
 
 

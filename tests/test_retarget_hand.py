@@ -101,11 +101,20 @@ def test_lost_tracking_holds_the_last_pose():
 
 
 def test_extreme_landmarks_never_violate_limits():
+    """The QP's limit constraints hold on its own solutions (the final clip is only a safety net): noisy, far
+    out-of-reach landmarks push many joints against their limits without crossing them."""
     hand = HandRetargeter(hand_xml())
     rng = np.random.default_rng(4)
     base = synthetic_landmarks(hand, hand.q)
-    out = [hand.step(base + rng.normal(scale=0.05, size=base.shape) * (k % 3 != 0)) for k in range(40)]
-    assert limit_violations(np.array(out), hand.lower, hand.upper) == 0
+    solved = []
+    for k in range(40):
+        hand.step(base + rng.normal(scale=0.05, size=base.shape) * (k % 3 != 0))
+        solved.append(hand.q_solved)
+    solved = np.array(solved)
+    assert limit_violations(solved, hand.lower, hand.upper) == 0
+    at_limit = (np.abs(solved - hand.lower) < 1e-3) | (np.abs(solved - hand.upper) < 1e-3)
+    assert at_limit.sum() >= 10  # the limits were actually pressed, so the check above tested something
+    assert limit_violations(solved, hand.lower + 0.01, hand.upper - 0.01) > 0  # and the counter counts
 
 
 def test_calibrate_scale_recovers_the_hand_ratio():

@@ -58,8 +58,12 @@ def test_allegro_ranges_and_tip_sites():
     for j, (lo, hi) in zip(allegro.JOINTS, allegro.JOINT_RANGES):
         np.testing.assert_allclose(m.joint(j).range, [lo, hi])
     assert sum(m.body_mass) == pytest.approx(0.6444, abs=1e-3)
-    for s in allegro.TIP_SITES:
-        assert m.site(s).id >= 0
+    # one tip site per finger, each on the last body of its own finger chain, beyond that body's origin
+    bodies = [int(m.site_bodyid[m.site(s).id]) for s in allegro.TIP_SITES]
+    assert len(set(bodies)) == len(allegro.TIP_SITES) == 4
+    for s, b in zip(allegro.TIP_SITES, bodies):
+        assert not any(m.body_parentid[c] == b for c in range(m.nbody)), f"{s} is not on a finger's last body"
+        assert m.site(s).pos[2] > 0.03
 
 
 def test_allegro_fingertip_fk_matches_real_model(shared):
@@ -70,8 +74,7 @@ def test_allegro_fingertip_fk_matches_real_model(shared):
     ours = mujoco.MjModel.from_xml_string(allegro.hand_xml())
     real = mujoco.MjModel.from_xml_path(str(real_path))
     od, rd = mujoco.MjData(ours), mujoco.MjData(real)
-    # The real model has no tip sites: ours sit on the same *_tip bodies at the URDF tip offsets.
-    offsets = {"ff": 0.0387, "mf": 0.0387, "rf": 0.0387, "th": 0.0543}
+    offsets = {f: _vendor_tip_extent(real, rd, f) for f in ("ff", "mf", "rf", "th")}
     rng = np.random.default_rng(0)
     worst = 0.0
     for _ in range(200):
@@ -88,6 +91,24 @@ def test_allegro_fingertip_fk_matches_real_model(shared):
             our_tip = od.site(f"{f}_tip").xpos - od.body("palm").xpos
             worst = max(worst, float(np.linalg.norm(real_tip - our_tip)))
     assert worst < 1e-3
+
+
+def _vendor_tip_extent(model: mujoco.MjModel, data: mujoco.MjData, finger: str) -> float:
+    """The vendor model has no tip sites: its fingertip is where the *_tip body's visual mesh ends along the body's
+    z axis (the finger's length direction), read from the mesh vertices themselves."""
+    mujoco.mj_forward(model, data)
+    body = model.body(f"{finger}_tip").id
+    r_body, p_body = data.xmat[body].reshape(3, 3), data.xpos[body]
+    best = 0.0
+    for g in range(model.ngeom):
+        if model.geom_bodyid[g] != body or model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
+            continue
+        mesh = model.geom_dataid[g]
+        v = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
+        in_body = (v @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g] - p_body) @ r_body
+        best = max(best, float(in_body[:, 2].max()))
+    assert best > 0.02, f"no tip mesh found on {finger}_tip"
+    return best
 
 
 def test_ik_model_has_only_arm_joints():

@@ -217,6 +217,12 @@ def test_reads_official_layout_with_sensible_defaults(tmp_path):
 
 
 ZARR2 = ROOT / ".venv-zarr2" / "bin" / "python"
+#: Not the official code (it is not on PyPI and tests fetch nothing): our reading of what the official
+#: `ReplayBuffer.copy_from_path(path, keys=...)` does with its numpy backend, run under the zarr 2.12 /
+#: numcodecs 0.11 that its INSTALL.md pins. Reproduced: `zarr.open(path, "r")` of the store with zarr 2's format
+#: auto-detection and codecs; every `meta/` array read into numpy (0-d arrays as scalars); each requested `data/`
+#: key read whole; the invariant `ReplayBuffer.__init__` asserts (every key's first dimension equals
+#: `episode_ends[-1]`). Not reproduced: its re-chunking and re-compression into memory, which change no values.
 OFFICIAL_LOADER = textwrap.dedent(
     """
     # The official ReplayBuffer.copy_from_path(path, keys=...) numpy-backend semantics, with zarr 2.x calls.
@@ -239,7 +245,8 @@ OFFICIAL_LOADER = textwrap.dedent(
 
 
 @pytest.mark.skipif(not ZARR2.exists(), reason=".venv-zarr2 (zarr 2.12 + numcodecs 0.11) is made by .ci/setup.sh --test")
-def test_official_loader_under_zarr2_reads_our_dataset(tmp_path):
+def test_official_loader_reading_under_zarr2_reads_our_dataset(tmp_path):
+    """zarr 2.12 and our reading of the official ReplayBuffer loader (`OFFICIAL_LOADER`) read our store."""
     import json
 
     path = tmp_path / "ours.zarr"

@@ -145,6 +145,7 @@ def test_refusals(lift, tmp_path):
 
 
 def test_eval_cli_workers_video_and_onnx(lift, tmp_path):
+    ort = pytest.importorskip("onnxruntime", reason="onnxruntime is in the test extra (.ci/setup.sh --test)")
     run = tmp_path / "run"
     assert _train(str(lift), "--out", str(run), "--steps", "5", *FAST).returncode == 0
     out = tmp_path / "eval.json"
@@ -155,13 +156,14 @@ def test_eval_cli_workers_video_and_onnx(lift, tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
     assert res["episodes"] == 2 and [e["seed"] for e in res["per_episode"]] == [0, 1]
-    assert 0 <= res["ci95"][0] <= res["success_rate"] <= res["ci95"][1] <= 1
+    from dp3_toolkit.policy.evaluate import wilson_interval
+
+    assert res["ci95"] == list(wilson_interval(res["successes"], 2))
     assert "95 % CI" in r.stdout and video.stat().st_size > 1000
     onnx_path = tmp_path / "denoiser.onnx"
     r = subprocess.run([str(BIN / "dp3-eval"), str(run / "latest.pt"), "--export-onnx", str(onnx_path)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    ort = pytest.importorskip("onnxruntime")
     policy = Policy.load(run / "latest.pt", device="cpu")
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     x, t, g = np.random.randn(2, 4, 7).astype(np.float32), np.array([10, 90]), np.random.randn(2, 256).astype(
@@ -170,6 +172,16 @@ def test_eval_cli_workers_video_and_onnx(lift, tmp_path):
     with torch.no_grad():
         want = policy.net.model(torch.tensor(x), torch.tensor(t), torch.tensor(g)).numpy()
     np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-4)
+
+
+def test_wilson_interval_against_published_values():
+    from dp3_toolkit.policy.evaluate import wilson_interval
+
+    # Wilson score intervals at z = 1.96 (e.g. Newcombe 1998, Statistics in Medicine 17:857, table I)
+    assert wilson_interval(81, 263) == pytest.approx((0.2553, 0.3662), abs=1e-4)
+    assert wilson_interval(15, 148) == pytest.approx((0.0624, 0.1605), abs=1e-4)
+    assert wilson_interval(0, 20) == pytest.approx((0.0, 0.1611), abs=1e-4)
+    assert wilson_interval(20, 20) == pytest.approx((0.8389, 1.0), abs=1e-4)
 
 
 def test_ddp_with_two_cpu_processes_on_any_dataset_size(lift, tmp_path):
