@@ -3,7 +3,9 @@
 # unseen scenes (seeds 1000–1019). Usage: bash bench/learning.sh [OUT_DIR] [task:robot ...]
 # Extra dp3-train options go in DP3_TRAIN_ARGS (e.g. "--augment-shift 0" for the official recipe), extra
 # dp3-collect options in DP3_COLLECT_ARGS (e.g. "--expert-noise 0.01"). SEED=s (default
-# 0) records the demos with seeds 100·s … 100·s+9 and trains with seed s; the evaluation scenes stay 1000–1019.
+# 0) records the demos from scene seeds 100000·s on (0–9 for s = 0; with --scenes cover, from the pool 100000·s …
+# 100000·s + 199) and trains with seed s, so seeds are independent demo sets and runs; the evaluation scenes stay
+# 1000–1019, outside every pool.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-/tmp/dp3-learning}"; shift || true
@@ -13,7 +15,7 @@ seed=${SEED:-0}
 for t in "${tasks[@]}"; do
   task=${t%%:*}; robot=${t##*:}; d="$out/$task"
   rm -rf "$d"; mkdir -p "$d"
-  "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes 10 --num-points 512 --seed $((100 * seed)) \
+  "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes 10 --num-points 512 --seed $((100000 * seed)) \
     --out "$d/data.zarr" --no-mcap ${DP3_COLLECT_ARGS:-} > "$d/log" 2>&1
   start=$(date +%s)
   # shellcheck disable=SC2086

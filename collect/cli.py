@@ -46,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-browser", action="store_true", help="teleop from the terminal only")
     ap.add_argument("--workers", type=int, default=1, help="scripted: parallel worker processes")
     ap.add_argument("--keep-failures", action="store_true", help="also keep episodes the task's detector failed")
+    ap.add_argument("--scenes", choices=("cover", "sequential"), default="sequential",
+                    help="scripted: which scene seeds to record — consecutive seeds from --seed, or 'cover': the "
+                         "seeds (from a pool of 20 per episode) whose placements spread most evenly over the "
+                         "task's randomization")
     ap.add_argument("--expert-noise", type=float, default=0.0, metavar="M",
                     help="scripted: execute the expert's actions with a smooth random TCP offset of M metres (std) "
                          "while recording its own actions (noise-injected demonstrations)")
@@ -138,7 +142,15 @@ def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resu
     bar = tqdm(total=n, desc=f"{task_name} ({robot})", unit="ep", disable=None)
     log_task = make_task(task_name, robot, TaskConfig(render=False)) if log else None
     t_log = 0.0
-    for r in scripted_episodes(task_name, robot, config, first_seed=first_seed, episodes=n, workers=args.workers,
+    if args.scenes == "cover":
+        from dp3_toolkit.collect.scripted import covering_seeds
+
+        probe = make_task(task_name, robot, TaskConfig(render=False))
+        seeds = covering_seeds(probe, first_seed, n)
+        probe.close()
+    else:
+        seeds = range(first_seed, first_seed + max(n * 3, n + 10))
+    for r in scripted_episodes(task_name, robot, config, seeds=seeds, episodes=n, workers=args.workers,
                                keep_failures=args.keep_failures, on_attempt=on_attempt, noise=args.expert_noise):
         idx = writer.add_episode(r.frames, seed=r.seed, success=r.success,
                                  source="scripted-noise" if args.expert_noise else "scripted",

@@ -1,8 +1,9 @@
 """Headless collection from a task's scripted expert, optionally in parallel worker processes.
 
-Episode k uses seed ``seed + k``. Workers run episodes; the parent process is the only writer and appends results
-in seed order, so the dataset is the same whatever the number of workers. Failed episodes are skipped (and more
-seeds tried) unless failures are kept.
+Episodes use the scene seeds in the order given — consecutive seeds, or `covering_seeds`, which spreads the
+demonstrations over the task's randomization. Workers run episodes; the parent process is the only writer and
+appends results in that order, so the dataset is the same whatever the number of workers. Failed episodes are
+skipped (and the next seeds tried) unless failures are kept.
 
 Noise injection (``noise`` metres, DART-style): the robot executes the expert's action plus a smooth random offset
 of the TCP position (an AR(1) process with standard deviation ``noise`` and correlation 0.7 per step, drawn from the
@@ -16,7 +17,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import queue
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,27 +83,56 @@ def _worker(task_name: str, robot: str, config: TaskConfig, seeds: mp.Queue, res
     task.close()
 
 
+def covering_seeds(task, first_seed: int, n: int, pool: int | None = None, iterations: int = 50) -> list[int]:
+    """Scene seeds ordered so that the first ``n`` spread over the task's randomization as evenly as possible.
+
+    Each of ``pool`` candidate seeds (``first_seed …``, default 20 per episode) is described by where its
+    placement falls in each of the task's declared randomization ranges (`Task.scene_vector`, 0…1 per range).
+    The first ``n`` are the k-medoids of the pool (started from farthest point sampling): scenes such that a
+    random new scene lies, on average, as close as possible to one of them — ten random placements often leave
+    part of the range without a nearby demonstration, and a policy extrapolates there. The other candidates
+    follow, nearest to the chosen ones first, so an expert failure falls back to a seed that covers the same part.
+    """
+    pool = pool or 20 * n
+    seeds = list(range(first_seed, first_seed + pool))
+    feats = np.array([task.scene_vector(s) for s in seeds])
+    d = np.linalg.norm(feats[:, None] - feats[None], axis=2)
+    chosen = [int(np.argmin(d.sum(1)))]  # the most central scene
+    while len(chosen) < min(n, pool):
+        chosen.append(int(np.argmax(d[:, chosen].min(1))))
+    for _ in range(iterations):  # k-medoids: each chosen scene moves to the medoid of the scenes nearest to it
+        near = np.argmin(d[:, chosen], axis=1)
+        moved = [int(np.flatnonzero(near == c)[np.argmin(d[np.ix_(near == c, near == c)].sum(1))])
+                 for c in range(len(chosen))]
+        if moved == chosen:
+            break
+        chosen = moved
+    rest = sorted(set(range(pool)) - set(chosen), key=lambda k: d[k, chosen].min())
+    return [seeds[k] for k in chosen + rest]
+
+
 def scripted_episodes(
     task_name: str,
     robot: str,
     config: TaskConfig,
     *,
-    first_seed: int,
+    seeds: Sequence[int],
     episodes: int,
     workers: int = 1,
     keep_failures: bool = False,
-    max_attempts: int | None = None,
     on_attempt: Callable[[EpisodeResult], None] | None = None,
     noise: float = 0.0,
 ):
-    """Yield `EpisodeResult`s to keep, in seed order, until ``episodes`` are kept (or attempts run out)."""
-    max_attempts = max_attempts or max(episodes * 3, episodes + 10)
+    """Try ``seeds`` in order and yield the `EpisodeResult`s to keep, in that order, until ``episodes`` are kept
+    (or the seeds run out)."""
+    seeds = list(seeds)
+    max_attempts = len(seeds)
     kept = 0
     if workers <= 1:
         task = make_task(task_name, robot, config)
         try:
             for k in range(max_attempts):
-                r = run_expert_episode(task, first_seed + k, noise)
+                r = run_expert_episode(task, seeds[k], noise)
                 if on_attempt:
                     on_attempt(r)
                 if r.success or keep_failures:
@@ -114,21 +144,21 @@ def scripted_episodes(
             task.close()
         return
     ctx = mp.get_context("spawn")
-    seeds: mp.Queue = ctx.Queue()
+    queue_in: mp.Queue = ctx.Queue()
     results: mp.Queue = ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(task_name, robot, config, seeds, results, noise), daemon=True)
+    procs = [ctx.Process(target=_worker, args=(task_name, robot, config, queue_in, results, noise), daemon=True)
              for _ in range(workers)]
     for p in procs:
         p.start()
     issued = 0
     pending: dict[int, Any] = {}
-    next_seed = first_seed
+    k = 0  # the next attempt to hand out, in order
     try:
         while issued < min(max_attempts, episodes + workers):
-            seeds.put(first_seed + issued)
+            queue_in.put(seeds[issued])
             issued += 1
-        while kept < episodes and next_seed < first_seed + max_attempts:
-            while next_seed not in pending:
+        while kept < episodes and k < max_attempts:
+            while seeds[k] not in pending:
                 try:
                     r = results.get(timeout=1.0)
                 except queue.Empty:
@@ -138,20 +168,20 @@ def scripted_episodes(
                 if isinstance(r, tuple):
                     raise RuntimeError(f"worker failed on seed {r[1]}: {r[2]}")
                 pending[r.seed] = r
-            r = pending.pop(next_seed)
-            next_seed += 1
+            r = pending.pop(seeds[k])
+            k += 1
             if on_attempt:
                 on_attempt(r)
             if r.success or keep_failures:
                 kept += 1
                 yield r
             # keep the workers busy: one more seed for each result consumed
-            if issued < first_seed + max_attempts - first_seed and kept + len(pending) < episodes + workers:
-                seeds.put(first_seed + issued)
+            if issued < max_attempts and kept + len(pending) < episodes + workers:
+                queue_in.put(seeds[issued])
                 issued += 1
     finally:
         for _ in procs:
-            seeds.put(None)
+            queue_in.put(None)
         deadline = time.time() + 5
         for p in procs:
             p.join(timeout=max(0.1, deadline - time.time()))

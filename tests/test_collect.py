@@ -95,6 +95,34 @@ def test_noise_injected_demonstrations_record_the_experts_own_actions():
     task.close()
 
 
+def test_covering_scenes_spread_over_the_randomization(tmp_path):
+    """--scenes cover: the chosen seeds' placements cover the task's randomization better than consecutive seeds
+    (a new random scene lies closer, on average, to one of them), and the dataset records those seeds."""
+    from dp3_toolkit.collect.scripted import covering_seeds
+    from dp3_toolkit.collect.tasks import make_task
+    from dp3_toolkit.collect.tasks.base import TaskConfig
+
+    task = make_task("hand_lift", "allegro", TaskConfig(render=False))
+    order = covering_seeds(task, 0, 10)
+    assert sorted(order) == list(range(200))  # every candidate, the best-spread first
+    pool = np.array([task.scene_vector(s) for s in range(2000, 2400)])  # new scenes, as an evaluation draws them
+    assert pool.shape[1] == 2 and pool.min() >= 0 and pool.max() <= 1  # can x and y, within their ranges
+
+    def gap(seeds):  # mean distance from a new scene to the nearest chosen one
+        chosen = np.array([task.scene_vector(s) for s in seeds])
+        return np.linalg.norm(pool[:, None] - chosen[None], axis=2).min(1).mean()
+
+    for base in (0, 100000, 200000):
+        assert gap(covering_seeds(task, base, 10)[:10]) < 0.9 * gap(range(base, base + 10)), base
+    task.close()
+    out = tmp_path / "cover.zarr"
+    r = run("--source", "scripted", "--episodes", "3", "--scenes", "cover", "--out", str(out), "--no-mcap")
+    assert r.returncode == 0, r.stderr
+    lift = make_task("lift", "gripper", TaskConfig(render=False))
+    assert [e.seed for e in open_dataset(out).episodes()] == covering_seeds(lift, 0, 3)[:3]
+    lift.close()
+
+
 def test_resume_with_another_robot_or_task_is_refused(tmp_path):
     out = tmp_path / "lift.zarr"
     assert run("--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap").returncode == 0

@@ -217,6 +217,20 @@ class Task(ABC):
         self.on_reset()
         return self.observe(), self._info()
 
+    def scene_vector(self, seed: int) -> np.ndarray:
+        """Where in its randomization ``reset(seed)`` would place the scene: each range declared in
+        `randomization` (``name: [low, high]``) as the drawn value's position in it, 0…1, in declaration order.
+        Leaves the simulation reset (call `reset` before stepping)."""
+        ranges = {k: tuple(v) for k, v in self.randomization.items() if isinstance(v, (list, tuple)) and len(v) == 2}
+        draws = _DrawRecorder(np.random.default_rng(seed), ranges)
+        mujoco.mj_resetData(self.model, self.data)
+        self.randomize(draws)
+        missing = [k for k in ranges if k not in draws.values]
+        if missing:
+            raise WorkcellError(f"task {self.name!r} declares randomization ranges {missing} that randomize() does "
+                                f"not draw with rng.uniform(low, high)")
+        return np.array([draws.values[k] for k in ranges], dtype=float)
+
     def on_reset(self) -> None:
         """Hook for subclasses that track state across an episode."""
 
@@ -362,6 +376,28 @@ class Task(ABC):
     def body_geoms(self, *bodies: str) -> set[int]:
         ids = {self.model.body(b).id for b in bodies}
         return {g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] in ids}
+
+
+class _DrawRecorder:
+    """A random generator that notes every scalar ``uniform(low, high)`` draw over a declared range, as its
+    position in that range (for `Task.scene_vector`); other draws pass through unrecorded."""
+
+    def __init__(self, rng: np.random.Generator, ranges: dict[str, tuple[float, float]]) -> None:
+        self.rng = rng
+        self.ranges = ranges
+        self.values: dict[str, float] = {}
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        v = self.rng.uniform(low, high, size)
+        if size is None:
+            for key, (lo, hi) in self.ranges.items():
+                if key not in self.values and (low, high) == (lo, hi):
+                    self.values[key] = (float(v) - lo) / (hi - lo)
+                    break
+        return v
+
+    def __getattr__(self, name: str):
+        return getattr(self.rng, name)
 
 
 class Expert(ABC):
