@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scripted: which scene seeds to record — consecutive seeds from --seed, or 'cover': the "
                          "seeds (from a pool of 20 per episode) whose placements spread most evenly over the "
                          "task's randomization")
+    ap.add_argument("--scripted-until", choices=("done", "success"), default="success",
+                    help="scripted: end each demonstration when the expert has finished its motion ('done'), or "
+                         "at the instant the task's success detector fires ('success')")
     ap.add_argument("--expert-noise", type=float, default=0.0, metavar="M",
                     help="scripted: execute the expert's actions with a smooth random TCP offset of M metres (std) "
                          "while recording its own actions (noise-injected demonstrations)")
@@ -100,7 +103,8 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError("--expert-noise perturbs the scripted expert; it needs --source scripted")
     out = Path(args.out or f"data/{task_name}.zarr")
     config = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
-                        num_points=args.num_points, terminate_on_success=(source == "scripted"))
+                        num_points=args.num_points,
+                        terminate_on_success=source == "scripted" and args.scripted_until == "success")
     task = make_task(task_name, robot.name, config)
     driver = _hand_driver(args, task) if source == "hand" else None  # before the store: a bad source changes nothing
     meta = dataset_metadata(task)

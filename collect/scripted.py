@@ -41,7 +41,10 @@ NOISE_CORRELATION = 0.7
 
 
 def run_expert_episode(task, seed: int, noise: float = 0.0) -> EpisodeResult:
-    """One expert episode on ``task``, recorded frame by frame (with ``noise``, see the module docstring)."""
+    """One expert episode on ``task``, recorded frame by frame (with ``noise``, see the module docstring).
+
+    It ends when the expert is done — or, if the task's config says ``terminate_on_success``, as soon as the
+    task's detector fires — and counts as successful if the detector fired at any step."""
     obs, info = task.reset(seed=seed)
     expert = task.make_expert()
     expert.reset()
@@ -60,7 +63,7 @@ def run_expert_episode(task, seed: int, noise: float = 0.0) -> EpisodeResult:
             executed = action.copy()
             executed[:3] += offset
         obs, _, terminated, truncated, info = task.step(executed)
-        success = bool(info["success"])
+        success = success or bool(info["success"])  # the task's detector fired at some step
         if terminated or truncated or expert.done:
             break
     return EpisodeResult(seed, buf.arrays(), success, buf.start_time, len(buf) * dt)

@@ -95,6 +95,24 @@ def test_noise_injected_demonstrations_record_the_experts_own_actions():
     task.close()
 
 
+def test_scripted_demonstrations_until_the_expert_is_done():
+    """--scripted-until done records the expert's whole motion (it keeps lifting past the success threshold) and
+    still marks the episode successful; 'success' stops at the instant the detector fires."""
+    from dp3_toolkit.collect.scripted import run_expert_episode
+    from dp3_toolkit.collect.tasks import make_task
+    from dp3_toolkit.collect.tasks.base import TaskConfig
+
+    short = make_task("lift", "gripper", TaskConfig(render=False, terminate_on_success=True))
+    full = make_task("lift", "gripper", TaskConfig(render=False, terminate_on_success=False))
+    a, b = run_expert_episode(short, 4), run_expert_episode(full, 4)
+    assert a.success and b.success
+    n = len(a.frames["action"])
+    assert len(b.frames["action"]) > n + 5
+    np.testing.assert_array_equal(a.frames["action"], b.frames["action"][:n])  # the same demonstration, longer
+    assert b.frames["state"][-1, 2] > a.frames["state"][-1, 2] + 0.03  # it went on lifting
+    short.close(), full.close()
+
+
 def test_covering_scenes_spread_over_the_randomization(tmp_path):
     """--scenes cover: the chosen seeds' placements cover the task's randomization better than consecutive seeds
     (a new random scene lies closer, on average, to one of them), and the dataset records those seeds."""
