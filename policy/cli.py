@@ -70,6 +70,9 @@ def train_main(argv: list[str] | None = None) -> int:
                     help="translate each training window's scene by a random x/y offset up to M metres (points, "
                          "end-effector state and actions together). Default: 0.05 on dp3-toolkit datasets whose "
                          "state and action name ee_x/ee_y, else 0; 0 = the official recipe")
+    ap.add_argument("--augment-rotate", type=float, default=None, metavar="DEG",
+                    help="turn each training window's scene by a random angle up to DEG degrees about a vertical "
+                         "axis (points, end-effector positions and orientations together); 0 = the official recipe")
     ap.add_argument("--state-min-range", type=float, default=None, metavar="R",
                     help="normalize agent_pos channels whose range in the demos is below R as if it were R. "
                          "Default: 0.1 on dp3-toolkit datasets, 0 (the official recipe) on others")
@@ -86,7 +89,8 @@ def train_main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(epochs=args.epochs, target_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                       seed=args.seed, device=args.device, checkpoint_every=args.checkpoint_every,
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes, tensorboard=args.tensorboard,
-                      wandb=args.wandb, augment_shift=args.augment_shift, state_min_range=args.state_min_range,
+                      wandb=args.wandb, augment_shift=args.augment_shift, augment_rotate=args.augment_rotate,
+                      state_min_range=args.state_min_range,
                       precision=args.precision)
     policy_cfg = {"variant": args.variant, "horizon": args.horizon, "n_obs_steps": args.n_obs_steps,
                   "n_action_steps": args.n_action_steps, "scheduler": args.scheduler,

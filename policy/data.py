@@ -7,6 +7,12 @@ tested window code is the training code. Only the To observation frames the enco
 Translation augmentation (``shift`` metres): each window's scene moves by one random x/y offset — its real points
 (not the zero rows that pad clouds to N points, which deployment never moves either), its end-effector state and
 its absolute end-effector actions alike.
+
+Yaw augmentation (``rotate`` degrees): each window's scene turns by one random angle about a vertical axis through
+``pivot`` (the demonstrations' mean TCP position) — real points, end-effector positions, and end-effector
+orientations (the rotation vectors ``ee_rx/ry/rz``, relative to the home orientation in the world frame, are
+composed with the turn) of state and absolute actions alike. It is the rotational counterpart of the translation:
+a demonstration of a cube at yaw ψ grasped at yaw φ also shows the cube at ψ + θ grasped at φ + θ.
 """
 
 from __future__ import annotations
@@ -24,7 +30,8 @@ from dp3_toolkit.policy.errors import TrainingError
 class TrainingData:
     """Point clouds (xyz), ``agent_pos`` (from data/state) and actions in memory — on the training device."""
 
-    def __init__(self, ds: Dataset, cfg: PolicyConfig, device: torch.device, shift: float = 0.0) -> None:
+    def __init__(self, ds: Dataset, cfg: PolicyConfig, device: torch.device, shift: float = 0.0,
+                 rotate: float = 0.0) -> None:
         for key in ("point_cloud", "state", "action"):
             if key not in ds.keys:
                 raise TrainingError(f"{ds.path}: no data/{key}; DP3 needs point_cloud, state and action")
@@ -46,18 +53,32 @@ class TrainingData:
         self.tensors = {k: torch.from_numpy(v).to(device) for k, v in self.arrays.items()}
         self.shift = float(shift)
         self.shift_channels = shift_channels(ds) if self.shift > 0 else {}
+        self.rotate = float(rotate)
+        self.rotate_channels = rotate_channels(ds) if self.rotate > 0 else {}
+        pos = self.arrays["agent_pos"][:, self.rotate_channels["agent_pos"][:2]] if self.rotate else np.zeros((1, 2))
+        self.pivot = torch.from_numpy(pos.mean(0).astype(np.float32)).to(device)
 
     def __len__(self) -> int:
         return len(self.index)
 
     def normalizer_data(self) -> dict[str, np.ndarray]:
-        """The arrays the normalizer is fitted on: widened by ±shift on the translated channels."""
-        if not self.shift:
+        """The arrays the normalizer is fitted on, widened to what augmentation can produce: ±shift on the translated
+        channels, and the ranges the yaw turns reach (measured on the data turned to ±rotate)."""
+        if not self.shift and not self.rotate:
             return self.arrays
         out = {}
         for key, a in self.arrays.items():
             flat = a.reshape(-1, a.shape[-1])
             lo, hi = flat.min(0).copy(), flat.max(0).copy()
+            if self.rotate and key in self.rotate_channels:
+                for sign in (-1.0, 1.0):
+                    turned = self._turn(key, torch.from_numpy(flat).to(self.device)[None],
+                                        torch.full((1,), sign * np.deg2rad(self.rotate), device=self.device))
+                    t = turned[0].cpu().numpy()
+                    if key == "point_cloud":
+                        t = t[np.abs(flat).sum(1) > 0]
+                    if len(t):
+                        lo, hi = np.minimum(lo, t.min(0)), np.maximum(hi, t.max(0))
             for c in self.shift_channels.get(key, []):
                 lo[c] -= self.shift
                 hi[c] += self.shift
@@ -75,6 +96,10 @@ class TrainingData:
         obs_idx = idx[:, : self.n_obs]
         out = {"point_cloud": self.tensors["point_cloud"][obs_idx], "agent_pos": self.tensors["agent_pos"][obs_idx],
                "action": self.tensors["action"][idx]}
+        if self.rotate and rng is not None:
+            theta = torch.from_numpy(np.deg2rad(rng.uniform(-self.rotate, self.rotate, len(idx))).astype(np.float32))
+            for key in self.rotate_channels:
+                out[key] = self._turn(key, out[key], theta.to(self.device))
         if self.shift and rng is not None:
             n = len(idx)
             d = torch.from_numpy(rng.uniform(-self.shift, self.shift, (n, 2)).astype(np.float32)).to(self.device)
@@ -85,6 +110,60 @@ class TrainingData:
                     offset = offset * x.ne(0).any(-1, keepdim=True)
                 x[..., ch] += offset
         return out
+
+
+    def _turn(self, key: str, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """``x`` (B, ..., C) with window b turned by ``theta[b]`` about the vertical axis through the pivot."""
+        b = x.shape[0]
+        c, s = theta.cos().view(b, *([1] * (x.dim() - 1))), theta.sin().view(b, *([1] * (x.dim() - 1)))
+        x = x.clone()
+        ch = self.rotate_channels[key]
+        px, py = ch[0], ch[1]
+        dx, dy = x[..., px : px + 1] - self.pivot[0], x[..., py : py + 1] - self.pivot[1]
+        nx, ny = self.pivot[0] + c * dx - s * dy, self.pivot[1] + s * dx + c * dy
+        if key == "point_cloud":  # padding rows stay at the origin
+            real = x.ne(0).any(-1, keepdim=True)
+            nx, ny = torch.where(real, nx, x[..., px : px + 1]), torch.where(real, ny, x[..., py : py + 1])
+        x[..., px : px + 1], x[..., py : py + 1] = nx, ny
+        if len(ch) == 5:  # ee_rx, ee_ry, ee_rz: R ← Rz(θ)·R
+            r = ch[2:]
+            x[..., r] = compose_yaw(x[..., r], theta.view(b, *([1] * (x.dim() - 2))).expand(x.shape[:-1]))
+        return x
+
+
+def compose_yaw(rotvec: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors of Rz(θ)·exp(r), through quaternions (angle kept in [0, π], as `matrix_to_rotvec` does)."""
+    angle = rotvec.norm(dim=-1, keepdim=True)
+    axis = torch.where(angle > 1e-12, rotvec / angle.clamp_min(1e-12), torch.zeros_like(rotvec))
+    w, v = torch.cos(angle / 2), axis * torch.sin(angle / 2)
+    hw, hz = torch.cos(theta / 2)[..., None], torch.sin(theta / 2)[..., None]
+    zv = torch.zeros_like(v)
+    zv[..., 2:3] = hz
+    # (hw, zv) ⊗ (w, v) = (hw·w − zv·v, hw·v + w·zv + zv × v)
+    nw = hw * w - (zv * v).sum(-1, keepdim=True)
+    nv = hw * v + w * zv + torch.cross(zv, v, dim=-1)
+    sign = torch.where(nw < 0, -1.0, 1.0)
+    nw, nv = nw * sign, nv * sign
+    norm = nv.norm(dim=-1, keepdim=True)
+    half = torch.atan2(norm, nw)
+    return torch.where(norm > 1e-12, nv / norm.clamp_min(1e-12) * 2 * half, 2 * nv)
+
+
+def rotate_channels(ds: Dataset) -> dict[str, list[int]]:
+    """Channels turned by yaw augmentation, per key: x, y (and ee_rx, ee_ry, ee_rz where the layout has them);
+    refused when the layout does not name the end effector's x/y or the actions are deltas."""
+    out = {"point_cloud": [0, 1]}
+    names = {"agent_pos": list(ds.attrs.get("state_names") or []), "action": list(ds.attrs.get("action_names") or [])}
+    if ds.attrs.get("action_mode", "absolute") != "absolute":
+        raise TrainingError(f"{ds.path}: --augment-rotate needs absolute actions (action_mode is "
+                            f"{ds.attrs.get('action_mode')}); train without it")
+    for key, n in names.items():
+        need = ["ee_x", "ee_y", "ee_rx", "ee_ry", "ee_rz"]
+        if not all(k in n for k in need):
+            raise TrainingError(f"{ds.path}: --augment-rotate needs the end-effector channels {need} in the "
+                                f"{'state' if key == 'agent_pos' else 'action'} names ({n}); train without it")
+        out[key] = [n.index(k) for k in need]
+    return out
 
 
 def shift_channels(ds: Dataset) -> dict[str, list[int]]:

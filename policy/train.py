@@ -75,6 +75,8 @@ class TrainConfig:
     state_min_range: float | None = None
     # metres: random x/y translation of each training window; None = automatic (`recipe_defaults`); 0 = official
     augment_shift: float | None = None
+    # degrees: random turn of each window about a vertical axis; None = automatic (`recipe_defaults`); 0 = official
+    augment_rotate: float | None = None
     # fp32 (the official recipe), bf16 or fp16: autocast for forward and loss; weights, optimizer and EMA stay fp32;
     # fp16 adds a gradient scaler. Meant for GPUs (tensor cores); bf16 also runs on CPUs with bf16 support.
     precision: str = "fp32"
@@ -85,13 +87,13 @@ class TrainConfig:
 def recipe_defaults(ds: Dataset) -> dict[str, float]:
     """The automatic values of the settings left at None, chosen from the dataset alone (no per-task flags)."""
     if not ds.attrs.get("schema_version"):  # no dp3-toolkit metadata (the official generators'): the paper's recipe
-        return {"augment_shift": 0.0, "state_min_range": 0.0}
+        return {"augment_shift": 0.0, "augment_rotate": 0.0, "state_min_range": 0.0}
     try:
         shift_channels(ds)
         shift = AUTO_SHIFT
     except TrainingError:
         shift = 0.0
-    return {"augment_shift": shift, "state_min_range": AUTO_STATE_MIN_RANGE}
+    return {"augment_shift": shift, "augment_rotate": 0.0, "state_min_range": AUTO_STATE_MIN_RANGE}
 
 
 class EMA:
@@ -199,7 +201,7 @@ class Trainer:
         self.cfg = cfg
         torch.manual_seed(cfg.seed)
         self.policy = DP3Policy(self.pconf).to(self.device)
-        self.data = TrainingData(ds, self.pconf, self.device, shift=cfg.augment_shift)
+        self.data = TrainingData(ds, self.pconf, self.device, shift=cfg.augment_shift, rotate=cfg.augment_rotate)
         if start:
             change = fingerprint_change(start.get("fingerprint"), self.data.fingerprint)
             if change:
@@ -298,7 +300,8 @@ class Trainer:
             shard = epoch_shard(len(self.data), cfg.seed, epoch, self.rank, self.world)
             for b in range(self.batch0 if epoch == self.epoch0 else 0, self.steps_per_epoch):
                 windows = shard[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-                aug = np.random.default_rng([cfg.seed, epoch, b, self.rank]) if self.data.shift else None
+                augmented = self.data.shift or self.data.rotate
+                aug = np.random.default_rng([cfg.seed, epoch, b, self.rank]) if augmented else None
                 losses.append(self.train_step(windows, aug))
                 bar.update(1)
                 if self.step % cfg.log_every == 0 or self.step == self.total_steps:

@@ -262,6 +262,46 @@ def test_translation_augmentation_moves_points_state_and_actions_together(lift, 
         TrainingData(ods, opc, torch.device("cpu"), shift=0.05)
 
 
+def test_yaw_augmentation_turns_points_state_and_actions_together(lift):
+    """--augment-rotate: one turn per window about the vertical axis through the pivot, applied to the real points,
+    the TCP position and the TCP orientation (R ← Rz(θ)·R) of state and actions; z, gripper and padding unchanged."""
+    from dp3_toolkit.collect.rotations import matrix_to_rotvec, rotvec_to_matrix
+    from dp3_toolkit.policy.data import TrainingData, compose_yaw
+    from dp3_toolkit.policy.dp3 import PolicyConfig
+
+    ds = open_dataset(lift)
+    pc = PolicyConfig(state_dim=7, action_dim=7, num_points=128)
+    plain = TrainingData(ds, pc, torch.device("cpu"))
+    turned = TrainingData(ds, pc, torch.device("cpu"), rotate=20.0)
+    windows = np.arange(0, 60, 4)
+    a, b = plain.batch(windows), turned.batch(windows, np.random.default_rng(3))
+    pivot = turned.pivot.numpy()
+    theta = np.deg2rad(np.random.default_rng(3).uniform(-20, 20, len(windows)))  # the draws the batch used
+    for w in range(len(windows)):
+        c, s = np.cos(theta[w]), np.sin(theta[w])
+        rz = np.array([[c, -s], [s, c]])
+        for key in ("agent_pos", "action"):
+            want_xy = (a[key][w, :, :2].numpy() - pivot) @ rz.T + pivot
+            np.testing.assert_allclose(b[key][w, :, :2].numpy(), want_xy, atol=1e-5)
+            for t in range(a[key].shape[1]):
+                r_turn = rotvec_to_matrix([0, 0, theta[w]]) @ rotvec_to_matrix(a[key][w, t, 3:6].numpy())
+                np.testing.assert_allclose(rotvec_to_matrix(b[key][w, t, 3:6].numpy()), r_turn, atol=1e-5)
+            torch.testing.assert_close(b[key][w, :, [2, 6]], a[key][w, :, [2, 6]])
+        pts, got = a["point_cloud"][w].numpy(), b["point_cloud"][w].numpy()
+        real = np.abs(pts).sum(-1) > 0
+        np.testing.assert_allclose(got[real][:, :2], (pts[real][:, :2] - pivot) @ rz.T + pivot, atol=1e-5)
+        assert (got[~real] == 0).all() and (got[..., 2] == pts[..., 2]).all()
+    assert np.abs(theta).max() > np.deg2rad(10)
+    # the normalizer covers the turned data
+    fit = turned.normalizer_data()["agent_pos"]
+    assert fit[:, 5].max() >= plain.arrays["agent_pos"][:, 5].max() + np.deg2rad(19)
+    # rotation vectors near π keep their angle in [0, π], as matrix_to_rotvec does
+    r = torch.tensor([[3.0, 0.0, 0.0]], dtype=torch.float64)
+    out = compose_yaw(r, torch.tensor([0.5], dtype=torch.float64)).numpy()[0]
+    np.testing.assert_allclose(out, matrix_to_rotvec(rotvec_to_matrix([0, 0, 0.5]) @ rotvec_to_matrix([3.0, 0, 0])),
+                               atol=1e-9)
+
+
 def test_mixed_precision_trains_with_fp32_master_weights(lift, tmp_path):
     common = dict(target_steps=1, batch_size=16, eval_episodes=0, device="cpu")
     first = {}
