@@ -149,6 +149,26 @@ def compose_yaw(rotvec: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     return torch.where(norm > 1e-12, nv / norm.clamp_min(1e-12) * 2 * half, 2 * nv)
 
 
+def demonstrated_yaw_spread(ds: Dataset) -> float:
+    """How much the demonstrations' final TCP yaw (degrees, about the world z axis, relative to the home
+    orientation) differs between episodes: large when the demonstrator turns the tool to each scene (a cube's
+    orientation), ~0 when every demonstration ends at the same yaw. 0 without orientation channels."""
+    names = list(ds.attrs.get("action_names") or [])
+    if ds.n_episodes < 2 or not {"ee_rx", "ee_ry", "ee_rz"} <= set(names):
+        return 0.0
+    actions = ds.load(["action"])["action"]
+    last = actions[np.asarray(ds.episode_ends) - 1][:, [names.index(k) for k in ("ee_rx", "ee_ry", "ee_rz")]]
+    yaws = []
+    for r in last.astype(np.float64):
+        t = np.linalg.norm(r)
+        k = r / t if t > 1e-12 else np.zeros(3)
+        kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        m = np.eye(3) + np.sin(t) * kx + (1.0 - np.cos(t)) * (kx @ kx)
+        yaws.append(np.arctan2(m[1, 0], m[0, 0]))
+    yaws = np.unwrap(np.sort(np.asarray(yaws)))
+    return float(np.degrees(yaws.max() - yaws.min()))
+
+
 def rotate_channels(ds: Dataset) -> dict[str, list[int]]:
     """Channels turned by yaw augmentation, per key: x, y (and ee_rx, ee_ry, ee_rz where the layout has them);
     refused when the layout does not name the end effector's x/y or the actions are deltas."""

@@ -40,13 +40,17 @@ from dp3_toolkit.policy.checkpoint import (
     resolve_device,
     save_checkpoint,
 )
-from dp3_toolkit.policy.data import TrainingData, shift_channels
+from dp3_toolkit.policy.data import TrainingData, demonstrated_yaw_spread, rotate_channels, shift_channels
 from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig
 from dp3_toolkit.policy.errors import TrainingError
 from dp3_toolkit.policy.runlog import RunLog
 
 #: The translation augmentation (m) used by default on datasets whose layout names ee_x/ee_y.
 AUTO_SHIFT = 0.05
+#: The yaw augmentation (degrees) used by default when the demonstrations end at yaws spread over more than
+#: YAW_SPREAD_FOR_ROTATE degrees (the demonstrator turns the tool to each scene).
+AUTO_ROTATE = 15.0
+YAW_SPREAD_FOR_ROTATE = 10.0
 #: The normalizer floor (range) for agent_pos channels used by default on dp3-toolkit datasets.
 AUTO_STATE_MIN_RANGE = 0.1
 #: --precision: the autocast dtype of forward and loss (None: plain fp32).
@@ -93,7 +97,14 @@ def recipe_defaults(ds: Dataset) -> dict[str, float]:
         shift = AUTO_SHIFT
     except TrainingError:
         shift = 0.0
-    return {"augment_shift": shift, "augment_rotate": 0.0, "state_min_range": AUTO_STATE_MIN_RANGE}
+    rotate = 0.0
+    if demonstrated_yaw_spread(ds) > YAW_SPREAD_FOR_ROTATE:
+        try:
+            rotate_channels(ds)
+            rotate = AUTO_ROTATE
+        except TrainingError:
+            pass
+    return {"augment_shift": shift, "augment_rotate": rotate, "state_min_range": AUTO_STATE_MIN_RANGE}
 
 
 class EMA:
