@@ -302,6 +302,27 @@ def test_yaw_augmentation_turns_points_state_and_actions_together(lift):
                                atol=1e-9)
 
 
+def test_yaw_augmentation_is_on_by_default_only_where_demonstrations_turn_the_tool(lift, tmp_path):
+    from dp3_toolkit.collect.rotations import matrix_to_rotvec, rotvec_to_matrix
+    from dp3_toolkit.policy.data import demonstrated_yaw_spread
+    from dp3_toolkit.policy.train import AUTO_ROTATE, recipe_defaults
+
+    ds = open_dataset(lift)
+    base = demonstrated_yaw_spread(ds)
+    assert base < 10 and recipe_defaults(ds)["augment_rotate"] == 0.0
+    turned = tmp_path / "turned.zarr"
+    w = DatasetWriter.create(turned, ds.attrs)
+    for e in range(ds.n_episodes):
+        ep = ds.episode(e)
+        if e == 1:  # the second demonstration ends with the tool turned 25° further about z
+            r = rotvec_to_matrix([0, 0, np.deg2rad(25)]) @ rotvec_to_matrix(ep["action"][-1, 3:6])
+            ep["action"][-1, 3:6] = matrix_to_rotvec(r)
+        w.add_episode(ep, seed=e)
+    t = open_dataset(turned)
+    assert abs(demonstrated_yaw_spread(t) - 25) < base + 0.1
+    assert recipe_defaults(t)["augment_rotate"] == AUTO_ROTATE
+
+
 def test_mixed_precision_trains_with_fp32_master_weights(lift, tmp_path):
     common = dict(target_steps=1, batch_size=16, eval_episodes=0, device="cpu")
     first = {}
