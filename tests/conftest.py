@@ -18,6 +18,26 @@ def shared() -> Path:
     return SHARED
 
 
+_DESELECTED: list = []
+
+
+def pytest_deselected(items):
+    _DESELECTED.extend(items)
+
+
+def _accidentally_deselected(config) -> list:
+    """Deselected tests that neither half of `.ci/run` (``-m 'not slow'``, then ``-m slow``) runs: under CI a -k
+    filter or another marker expression would leave them out silently."""
+    expr = (config.option.markexpr or "").strip()
+    out = []
+    for item in _DESELECTED:
+        slow = item.get_closest_marker("slow") is not None
+        if (expr == "not slow" and slow) or (expr == "slow" and not slow):
+            continue
+        out.append(item)
+    return out
+
+
 def pytest_sessionfinish(session, exitstatus):
     """Under CI=true a skipped test fails the run: CI's set-up installs everything every test needs (../shared,
     Chromium, the zarr 2.12, MediaPipe and wheel environments, onnxruntime), so a skip there means something broke."""
@@ -32,4 +52,10 @@ def pytest_sessionfinish(session, exitstatus):
         for rep in skipped:
             reason = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else str(rep.longrepr)
             reporter.write_line(f"  {rep.nodeid}: {reason}")
+        session.exitstatus = 1
+    missed = _accidentally_deselected(session.config)
+    if missed and reporter:
+        reporter.write_line(f"CI=true: {len(missed)} test(s) deselected that no CI run covers:", red=True)
+        for item in missed[:20]:
+            reporter.write_line(f"  {item.nodeid}")
         session.exitstatus = 1
