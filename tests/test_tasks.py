@@ -159,3 +159,27 @@ def test_bad_input_is_refused_with_a_clear_message():
         task.step(np.zeros(3))
     with pytest.raises(WorkcellError, match="NaN"):
         task.step(np.full(7, np.nan))
+
+
+def test_pour_expert_sets_the_bowl_down_away_from_where_it_picked_it_up():
+    """The return leg must not revisit the way out (a two-frame policy cannot tell them apart): the bowl ends beside
+    the container, far from its start, and the TCP never stands still twice at the pick-up spot."""
+    task = collect.make_task("pour", "gripper", collect.TaskConfig(render=False))
+    for seed in (0, 3):
+        task.reset(seed=seed)
+        start = task.data.body("bowl").xpos.copy()
+        box = task.data.body("container").xpos.copy()
+        expert = task.make_expert()
+        expert.reset()
+        tcp = []
+        while not expert.done:
+            task.step(expert.act())
+            tcp.append(task.tcp_pose()[0])
+        end = task.data.body("bowl").xpos
+        assert task.is_success()
+        assert np.linalg.norm((end - start)[:2]) > 0.05
+        assert abs(end[0] - box[0]) < 0.02 and 0.12 < box[1] - end[1] < 0.2
+        tcp = np.array(tcp)
+        near_pickup = np.linalg.norm(tcp[:, :2] - (start[:2] + [0.0, -0.055]), axis=1) < 0.03
+        first_leave = np.argmin(near_pickup[np.argmax(near_pickup):]) + np.argmax(near_pickup)
+        assert not near_pickup[first_leave:].any(), "the expert came back to the pick-up spot"

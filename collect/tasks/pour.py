@@ -1,11 +1,17 @@
-"""`pour` (gripper): pick up a bowl holding small balls, pour them into a container, put the bowl back upright.
+"""`pour` (gripper): pick up a bowl holding small balls, pour them into a container, set the bowl down beside it.
 
 The bowl (r 5.5 cm, 6 cm walls of 12 segments) is grasped by its rim on the side away from the container, carried over the
-container, tilted about the world x axis to pour, then set back down where it was and released.
+container, tilted about the world x axis to pour, then turned upright while it is carried to the table beside the
+container (on the bowl's side, 2 cm from the container) and released — the paper's "pick the bowl, pour, and place".
 
 Randomization: bowl centre x ∈ [0.46, 0.56], y ∈ [−0.17, −0.11]; container centre x ∈ [0.46, 0.58],
 y ∈ [0.11, 0.17] (m). Success: ≥ 80 % of the 8 balls inside the container, and the bowl upright (tilt < 15°) on the
 table.
+
+The expert never retraces its way: the bowl is set down at least 5.8 cm from where it was picked up (the two ranges
+of y do not overlap), and every phase moves the tool, so no observation of the return leg repeats one of the way
+out with a different next action — a policy that sees two frames could not tell those apart (a bowl put back where
+it was picked up made the trained policy lift and lower the bowl at its start for the whole episode).
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ BOX_H = 0.035  # container wall half height
 class Pour(Task):
     name = "pour"
     robots = ("gripper",)
-    description = "pour the balls from a bowl into a container and put the bowl back upright"
+    description = "pour the balls from a bowl into a container and set the bowl down upright beside it"
     default_max_steps = 150
     randomization = {
         "bowl_x": [0.46, 0.56],
@@ -126,29 +132,35 @@ class Pour(Task):
 
 
 class PourExpert(WaypointExpert):
-    tilt_deg = 125.0
+    tilt_deg = 125.0  # reached by the end of the tilt phase; the pour phase keeps turning, to tilt_deg + 10
+    gap = 0.02  # between the container's outer wall and the set-down bowl's wall
 
     def phases(self) -> list:
         t = self.task
         bowl, _ = t.body_pose("bowl")
         box, _ = t.body_pose("container")
         grip = top_down(t, np.pi / 2)  # closing axis along world y, across the rim
-        rim = bowl + [0.0, -BOWL_R, 2 * WALL_H - 0.013]
+        rim_dz = 2 * WALL_H - 0.013
+        rim = bowl + [0.0, -BOWL_R, rim_dz]
+        place = np.array([box[0], box[1] - (BOX_IN + 0.008) - self.gap - (BOWL_R + WALL_T), 0.0])
+        place_rim = place + [0.0, -BOWL_R, rim_dz]
         open_, closed = 0.035, t.tool_low
         carry_z = 0.24
         pour_at = np.array([box[0], box[1] + 0.015, carry_z])
-        tilted = rotvec_to_matrix(np.array([-np.deg2rad(self.tilt_deg), 0.0, 0.0])) @ grip
+
+        def tilted(deg: float) -> np.ndarray:
+            return rotvec_to_matrix(np.array([-np.deg2rad(deg), 0.0, 0.0])) @ grip
+
         return [
             lambda: (rim + [0, 0, 0.1], grip, open_, 12),
             lambda: (rim, grip, open_, 9),
             lambda: (rim, grip, closed, 5),
             lambda: (rim + [0, 0, 0.12], grip, closed, 8),
             lambda: (pour_at, grip, closed, 12),
-            lambda: (pour_at, tilted, closed, 14),
-            lambda: (pour_at, tilted, closed, 6),
-            lambda: (pour_at, grip, closed, 12),
-            lambda: (rim + [0, 0, 0.12], grip, closed, 12),
-            lambda: (rim + [0, 0, 0.003], grip, closed, 8),
-            lambda: (rim + [0, 0, 0.003], grip, open_, 4),
-            lambda: (rim + [0, 0, 0.1], grip, open_, 6),
+            lambda: (pour_at, tilted(self.tilt_deg), closed, 14),
+            lambda: (pour_at, tilted(self.tilt_deg + 10.0), closed, 6),
+            lambda: (place_rim + [0, 0, 0.1], grip, closed, 14),
+            lambda: (place_rim + [0, 0, 0.003], grip, closed, 8),
+            lambda: (place_rim + [0, 0, 0.003], grip, open_, 4),
+            lambda: (place_rim + [0, 0, 0.1], grip, open_, 6),
         ]
