@@ -5,7 +5,8 @@
 # dp3-collect options in DP3_COLLECT_ARGS (e.g. "--expert-noise 0.01"). SEED=s (default
 # 0) records the demos from scene seeds 100000·s on (0–9 for s = 0; with --scenes cover, from the pool 100000·s …
 # 100000·s + 199) and trains with seed s, so seeds are independent demo sets and runs; the evaluation scenes stay
-# 1000–1019, outside every pool.
+# 1000–1019, outside every pool. The rollouts go to OUT_DIR/TASK/rollouts.zarr (python bench/failures.py sorts the
+# failures; dp3-view shows them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-/tmp/dp3-learning}"; shift || true
@@ -21,6 +22,7 @@ for t in "${tasks[@]}"; do
   # shellcheck disable=SC2086
   "$bin/dp3-train" "$d/data.zarr" --out "$d/run" --steps 1500 --eval-episodes 0 --seed "$seed" ${DP3_TRAIN_ARGS:-} >> "$d/log" 2>&1
   wall=$(($(date +%s) - start))
-  "$bin/dp3-eval" "$d/run/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$d/eval.json" >> "$d/log" 2>&1
-  echo "| $task | $robot | seed $seed ${DP3_COLLECT_ARGS:-} ${DP3_TRAIN_ARGS:-} | $(tail -1 "$d/log" | sed 's/.*: //') | ${wall} s |"
+  "$bin/dp3-eval" "$d/run/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$d/eval.json" \
+    --record "$d/rollouts.zarr" >> "$d/log" 2>&1
+  echo "| $task | $robot | seed $seed ${DP3_COLLECT_ARGS:-} ${DP3_TRAIN_ARGS:-} | $(grep " successful = " "$d/log" | tail -1 | sed 's/.*: //') | ${wall} s |"
 done
