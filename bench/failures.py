@@ -7,13 +7,13 @@ deterministic: the replayed robot state is checked against the recorded one), wh
 does not hold — where the objects were. Each failed episode is then put in one category:
 
 - ``missed grasp`` — the object never rose 1 cm; the line gives where the tool was, relative to the object, when
-  it closed (its largest closing step), and how open it stayed (a gripper stopped wide of the cube's width means a
+  it closed (its largest closing step within 10 cm of the object), and how open it stayed (a gripper stopped wide of the cube's width means a
   yaw error);
 - ``dropped`` — the object rose at least 3 cm, then fell back below 1 cm;
 - ``weak grasp`` — the object rose 1 cm or more but never to the goal height (it was dragged, tilted or squeezed
   up, not held), with its highest and final rise;
 - task-specific: drill ``held, tip missed the cube`` (closest tip–cube distance), pour ``poured k of 8`` /
-  ``bowl not set back upright``.
+  ``bowl not set down upright``.
 
 The per-category counts go in bench/RESULTS.md; the same episodes can be looked at in `dp3-view ROLLOUTS.zarr`.
 """
@@ -63,12 +63,22 @@ def classify(task, ep: dict[str, np.ndarray], r: dict[str, np.ndarray]) -> str:
     if task.name == "pour" and z.max() > 0.01:
         if r["balls_in"] < 7:
             return f"poured {r['balls_in']} of 8"
-        return "bowl not set back upright" if not r["upright"] else "bowl set back too late"
+        return "bowl not set down upright" if not r["upright"] else "bowl set down too late"
     if z.max() < 0.01:
         closing = np.diff(ep["action"][:, 6:].sum(1) if task.robot.kind == "gripper" else -ep["action"][:, 7:9].sum(1))
-        k = int(np.argmin(closing)) + 1 if len(closing) else 0
-        rel = 100 * (r["tcp"][k] - r["object"][k])
+        # the largest closing step within 10 cm of the object (a gripper also narrows from fully open to its
+        # pre-grasp opening at the start, far above the object); the largest anywhere if none came that close
+        n = len(closing)
+        near = np.linalg.norm(r["tcp"][1:n + 1] - r["object"][1:n + 1], axis=1) < 0.10
+        near &= closing < -1e-4
         extra = f", opening {100 * tool[-1, 0]:.1f} cm at the end" if task.robot.kind == "gripper" else ""
+        if not near.any():
+            d = r["tcp"][: n + 1] - r["object"][: n + 1]
+            rel = 100 * d[int(np.argmin(np.linalg.norm(d, axis=1)))]
+            return (f"missed grasp (never closed within 10 cm of the object; nearest {rel[0]:+.1f}, {rel[1]:+.1f}, "
+                    f"{rel[2]:+.1f} cm{extra})")
+        k = int(np.argmin(np.where(near, closing, np.inf))) + 1
+        rel = 100 * (r["tcp"][k] - r["object"][k])
         return f"missed grasp (tool − object at closing {rel[0]:+.1f}, {rel[1]:+.1f}, {rel[2]:+.1f} cm{extra})"
     if z.max() >= 0.03 and z[-1] < 0.01:
         return "dropped"

@@ -3,8 +3,8 @@
 # unseen scenes (seeds 1000–1019). Usage: bash bench/learning.sh [OUT_DIR] [task:robot ...]
 # Extra dp3-train options go in DP3_TRAIN_ARGS (e.g. "--augment-shift 0" for the official recipe), extra
 # dp3-collect options in DP3_COLLECT_ARGS (e.g. "--expert-noise 0.01"). SEED=s (default
-# 0) records the demos from scene seeds 100000·s on (0–9 for s = 0; with --scenes cover, from the pool 100000·s …
-# 100000·s + 199) and trains with seed s, so seeds are independent demo sets and runs; the evaluation scenes stay
+# 0) records the demos from scene seeds 100000·s on (dp3-collect's default --scenes cover picks them from the pool
+# 100000·s … 100000·s + 199; with --scenes sequential they are 100000·s … +9) and trains with seed s, so seeds are independent demo sets and runs; the evaluation scenes stay
 # 1000–1019, outside every pool. The rollouts go to OUT_DIR/TASK/rollouts.zarr (python bench/failures.py sorts the
 # failures; dp3-view shows them).
 set -euo pipefail

@@ -46,10 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-browser", action="store_true", help="teleop from the terminal only")
     ap.add_argument("--workers", type=int, default=1, help="scripted: parallel worker processes")
     ap.add_argument("--keep-failures", action="store_true", help="also keep episodes the task's detector failed")
-    ap.add_argument("--scenes", choices=("cover", "sequential"), default="sequential",
-                    help="scripted: which scene seeds to record — consecutive seeds from --seed, or 'cover': the "
-                         "seeds (from a pool of 20 per episode) whose placements spread most evenly over the "
-                         "task's randomization")
+    ap.add_argument("--scenes", choices=("cover", "sequential"), default="cover",
+                    help="scripted: which scene seeds to record — 'cover' (default): the seeds (from a pool of 20 "
+                         "per episode, starting at --seed) whose placements spread most evenly over the task's "
+                         "randomization; 'sequential': consecutive seeds from --seed")
     ap.add_argument("--scripted-until", choices=("done", "success"), default="success",
                     help="scripted: end each demonstration when the expert has finished its motion ('done'), or "
                          "at the instant the task's success detector fires ('success')")

@@ -31,7 +31,7 @@ def run(*args, timeout=300):
 
 def test_scripted_collection_end_to_end(tmp_path):
     out = tmp_path / "lift.zarr"
-    r = run("--robot", "gripper", "--source", "scripted", "--episodes", "3", "--out", str(out))
+    r = run("--robot", "gripper", "--source", "scripted", "--episodes", "3", "--scenes", "sequential", "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "saved 3 episodes" in r.stdout
     assert validate(out) == []
@@ -49,7 +49,8 @@ def test_scripted_collection_end_to_end(tmp_path):
     assert len(episodes) == 3 and meta["task"] == "lift"
     np.testing.assert_array_equal(episodes[1]["frames"]["action"], ds.episode(1)["action"])
     # resume: appends, seeds continue
-    r = run("--robot", "gripper", "--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap")
+    r = run("--robot", "gripper", "--source", "scripted", "--episodes", "1", "--scenes", "sequential", "--out",
+            str(out), "--no-mcap")
     assert r.returncode == 0, r.stderr
     ds = open_dataset(out)
     assert ds.n_episodes == 4 and ds.episode_info(3).seed == 3
@@ -134,10 +135,15 @@ def test_covering_scenes_spread_over_the_randomization(tmp_path):
         assert gap(covering_seeds(task, base, 10)[:10]) < 0.9 * gap(range(base, base + 10)), base
     task.close()
     out = tmp_path / "cover.zarr"
-    r = run("--source", "scripted", "--episodes", "3", "--scenes", "cover", "--out", str(out), "--no-mcap")
+    r = run("--source", "scripted", "--episodes", "3", "--out", str(out), "--no-mcap")  # cover is the default
     assert r.returncode == 0, r.stderr
     lift = make_task("lift", "gripper", TaskConfig(render=False))
-    assert [e.seed for e in open_dataset(out).episodes()] == covering_seeds(lift, 0, 3)[:3]
+    first = covering_seeds(lift, 0, 3)[:3]
+    assert [e.seed for e in open_dataset(out).episodes()] == first
+    # resume: the new episodes cover the range among themselves, from seeds after every seed already used
+    r = run("--source", "scripted", "--episodes", "2", "--out", str(out), "--no-mcap")
+    assert r.returncode == 0, r.stderr
+    assert [e.seed for e in open_dataset(out).episodes()][3:] == covering_seeds(lift, max(first) + 1, 2)[:2]
     lift.close()
 
 
@@ -158,8 +164,8 @@ def test_resume_with_another_robot_or_task_is_refused(tmp_path):
 
 def test_kill_9_during_collection_then_resume(tmp_path):
     out = tmp_path / "pour.zarr"
-    proc = subprocess.Popen([COLLECT, "--task", "pour", "--source", "scripted", "--episodes", "50", "--out",
-                             str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([COLLECT, "--task", "pour", "--source", "scripted", "--episodes", "50", "--scenes",
+                             "sequential", "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     n = 0
     while time.time() < deadline and n < 2:
@@ -176,7 +182,8 @@ def test_kill_9_during_collection_then_resume(tmp_path):
     saved = ds.n_episodes
     assert saved >= 2
     assert all("corrupt" not in p and "NaN" not in p for p in validate(out))
-    r = run("--task", "pour", "--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap")
+    r = run("--task", "pour", "--source", "scripted", "--episodes", "1", "--scenes", "sequential", "--out", str(out),
+            "--no-mcap")
     assert r.returncode == 0, r.stderr
     ds = open_dataset(out)
     assert ds.n_episodes == saved + 1 and validate(out) == []
