@@ -111,7 +111,6 @@ class TrainingData:
                 x[..., ch] += offset
         return out
 
-
     def _turn(self, key: str, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         """``x`` (B, ..., C) with window b turned by ``theta[b]`` about the vertical axis through the pivot."""
         b = x.shape[0]
@@ -156,16 +155,12 @@ def demonstrated_yaw_spread(ds: Dataset) -> float:
     names = list(ds.attrs.get("action_names") or [])
     if ds.n_episodes < 2 or not {"ee_rx", "ee_ry", "ee_rz"} <= set(names):
         return 0.0
+    from dp3_toolkit.collect.rotations import rotvec_to_matrix  # the convention the tasks record orientations in
+
     actions = ds.load(["action"])["action"]
     last = actions[np.asarray(ds.episode_ends) - 1][:, [names.index(k) for k in ("ee_rx", "ee_ry", "ee_rz")]]
-    yaws = []
-    for r in last.astype(np.float64):
-        t = np.linalg.norm(r)
-        k = r / t if t > 1e-12 else np.zeros(3)
-        kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-        m = np.eye(3) + np.sin(t) * kx + (1.0 - np.cos(t)) * (kx @ kx)
-        yaws.append(np.arctan2(m[1, 0], m[0, 0]))
-    yaws = np.unwrap(np.sort(np.asarray(yaws)))
+    mats = [rotvec_to_matrix(r) for r in last.astype(np.float64)]
+    yaws = np.unwrap(np.sort([np.arctan2(m[1, 0], m[0, 0]) for m in mats]))
     return float(np.degrees(yaws.max() - yaws.min()))
 
 
