@@ -7,8 +7,8 @@ deterministic: the replayed robot state is checked against the recorded one), wh
 does not hold — where the objects were. Each failed episode is then put in one category:
 
 - ``missed grasp`` — the object never rose 1 cm; the line gives where the tool was, relative to the object, when
-  it closed (its largest closing step within 10 cm of the object), and how open it stayed (a gripper stopped wide of the cube's width means a
-  yaw error);
+  it closed (its largest closing step within 10 cm of the object, or how near it came if it never closed there),
+  and how open it stayed (a gripper stopped wide of the cube's width means a yaw error);
 - ``dropped`` — the object rose at least 3 cm, then fell back below 1 cm;
 - ``weak grasp`` — the object rose 1 cm or more but never to the goal height (it was dragged, tilted or squeezed
   up, not held), with its highest and final rise;
@@ -67,7 +67,7 @@ def classify(task, ep: dict[str, np.ndarray], r: dict[str, np.ndarray]) -> str:
     if z.max() < 0.01:
         closing = np.diff(ep["action"][:, 6:].sum(1) if task.robot.kind == "gripper" else -ep["action"][:, 7:9].sum(1))
         # the largest closing step within 10 cm of the object (a gripper also narrows from fully open to its
-        # pre-grasp opening at the start, far above the object); the largest anywhere if none came that close
+        # pre-grasp opening at the start, far above the object); if none came that close, where it came nearest
         n = len(closing)
         near = np.linalg.norm(r["tcp"][1:n + 1] - r["object"][1:n + 1], axis=1) < 0.10
         near &= closing < -1e-4
