@@ -29,3 +29,7 @@ class InvalidCameraError(WorkcellError, ValueError):
 
 class RobotModelError(WorkcellError, ValueError):
     """A robot MJCF that lacks an element its role mapping names."""
+
+
+class CalibrationError(WorkcellError, ValueError):
+    """A calibration that cannot be made or read: too few or too similar poses, no board seen, a bad file."""

@@ -141,7 +141,7 @@ class Task(ABC):
         """A scripted expert for this task, acting in the task's action space."""
 
     # ---- scene ------------------------------------------------------------------------------------------------
-    def _scene_xml(self) -> str:
+    def _scene_xml(self, objects: bool = True) -> str:
         xy = " ".join(f"{v:.6f}" for v in look_at_xyaxes(np.array(self.camera_pos), np.array(self.camera_target)))
         pos = " ".join(map(str, self.camera_pos))
         return f"""<mujoco model="dp3_{self.name}">
@@ -169,15 +169,20 @@ class Task(ABC):
     <geom name="table" type="box" size="0.62 0.75 0.02" pos="0.42 0 -0.02" material="table"
           contype="1" conaffinity="3" friction="0.8 0.005 0.0001"/>
     <camera name="front" pos="{pos}" xyaxes="{xy}" fovy="{self.camera_fovy}"/>
-    {self.objects_xml()}
+    {self.objects_xml() if objects else ""}
   </worldbody>
 </mujoco>"""
 
-    def _build_model(self) -> mujoco.MjModel:
-        spec = mujoco.MjSpec.from_string(self._scene_xml())
+    def build_spec(self, objects: bool = True) -> mujoco.MjSpec:
+        """The workcell's MuJoCo spec — table, camera, the robot under ``robot/`` and (unless ``objects=False``)
+        the task's objects — for callers that add to the scene before compiling (e.g. a calibration board)."""
+        spec = mujoco.MjSpec.from_string(self._scene_xml(objects))
         frame = spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
         spec.attach(self.robot.spec(), prefix=ROBOT_PREFIX, frame=frame)
-        return spec.compile()
+        return spec
+
+    def _build_model(self) -> mujoco.MjModel:
+        return self.build_spec().compile()
 
     # ---- Gymnasium-style API ------------------------------------------------------------------------------------
     @property

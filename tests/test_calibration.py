@@ -1,0 +1,188 @@
+"""Camera-to-robot calibration: both set-ups recover the simulator's ground truth from rendered ChArUco views,
+degenerate motions and too few poses are refused with what to do, the printed board has the size it claims and
+is what the detector expects, `dp3-calibrate sim --save-views` → `solve` gives the same file, and bad files and
+boards give one clear error."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dp3_toolkit.collect.calibration import (
+    Calibration,
+    CharucoBoard,
+    detect_board,
+    motion_check,
+    pose_error,
+    solve_hand_eye,
+)
+from dp3_toolkit.collect.calibration_sim import SimCalibrationRig
+from dp3_toolkit.collect.errors import CalibrationError
+from dp3_toolkit.collect.rotations import rotvec_to_matrix
+
+CALIBRATE = str(Path(sys.executable).parent / "dp3-calibrate")
+
+
+def run(*args):
+    return subprocess.run([CALIBRATE, *map(str, args)], capture_output=True, text=True, timeout=300, check=False)
+
+
+def capture(rig: SimCalibrationRig, n: int, seed: int = 0, tilt_deg: float = 20.0):
+    poses, views = [], []
+    for pos, rot in rig.poses(n, seed=seed, tilt_deg=tilt_deg):
+        T = rig.move(pos, rot)
+        view = detect_board(rig.board, rig.render(), rig.intrinsics)
+        assert view is not None, "the rig's poses keep the board in view"
+        poses.append(T)
+        views.append(view)
+    return poses, views
+
+
+@pytest.mark.parametrize("setup", ["eye_to_hand", "eye_in_hand"])
+def test_calibration_recovers_the_simulated_camera(setup):
+    """12 rendered views: the solved transform is within 2 mm and 0.2° of the model's, and the residuals say so."""
+    rig = SimCalibrationRig(setup)
+    try:
+        poses, views = capture(rig, 12, seed=3)
+        result = solve_hand_eye(setup, poses, views, rig.intrinsics)
+        truth = rig.ground_truth()
+    finally:
+        rig.close()
+    mm, deg = pose_error(result.T, truth)
+    assert mm < 2.0 and deg < 0.2, (mm, deg)
+    assert result.n_poses == 12
+    assert result.reprojection_px < 0.5 and result.hand_eye_px < 0.5
+    assert result.hand_eye_mm < 1.0 and result.hand_eye_deg < 0.3
+    # Moving the camera in the model moves the answer: the test compares against the model, not a constant.
+    assert pose_error(result.T, np.eye(4))[0] > 50.0
+
+
+def test_too_few_poses_and_degenerate_motion_are_refused():
+    rig = SimCalibrationRig("eye_to_hand")
+    try:
+        poses, views = capture(rig, 5, seed=1)
+        with pytest.raises(CalibrationError, match=r"5 more pose\(s\) with the board in view \(5 of 10\)"):
+            solve_hand_eye("eye_to_hand", poses, views, rig.intrinsics)
+        poses, views = capture(rig, 12, seed=1, tilt_deg=0.0)  # translations only
+        with pytest.raises(CalibrationError, match="rotate the flange.*pure translation cannot be calibrated"):
+            solve_hand_eye("eye_to_hand", poses, views, rig.intrinsics)
+        with pytest.raises(CalibrationError, match="12 robot poses but 11 board views"):
+            solve_hand_eye("eye_to_hand", poses, views[:-1], rig.intrinsics)
+    finally:
+        rig.close()
+    # Rotations about one axis only (every pose turned about the tool's z): the guide asks for a second axis.
+    one_axis = []
+    for i in range(12):
+        T = np.eye(4)
+        T[:3, :3] = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(5.0 * i)]))
+        T[:3, 3] = [0.5, 0.01 * i, 0.2]
+        one_axis.append(T)
+    assert motion_check(one_axis) == [
+        "rotate about a second axis: every rotation so far turns about nearly the same axis"]
+    assert motion_check(one_axis[:3])[0] == "7 more pose(s) with the board in view (3 of 10)"
+
+
+def test_sim_views_solve_to_the_same_file_and_a_wrong_board_is_one_error(tmp_path):
+    out, views = tmp_path / "calib.json", tmp_path / "views"
+    p = run("sim", "--setup", "eye-in-hand", "--poses", "11", "--out", out, "--save-views", views)
+    assert p.returncode == 0, p.stderr
+    assert "enough poses and motion" in p.stdout
+    m = re.search(r"ground truth: ([\d.]+) mm, ([\d.]+)°", p.stdout)
+    assert m and float(m[1]) < 2.0 and float(m[2]) < 0.2, p.stdout
+    sim = Calibration.load(out)
+    assert sim.setup == "eye_in_hand" and sim.n_poses == 11 and (sim.width, sim.height) == (640, 480)
+    assert len(json.loads((views / "views.json").read_text())["views"]) == 11
+
+    again = tmp_path / "again.json"
+    p = run("solve", views, "--setup", "eye-in-hand", "--out", again)
+    assert p.returncode == 0, p.stderr
+    solved = Calibration.load(again)
+    np.testing.assert_allclose(solved.T, sim.T, atol=1e-6)  # the PNGs are lossless: the same detections
+    assert solved.board == sim.board
+    flange = np.eye(4)
+    flange[:3, 3] = [0.4, 0.1, 0.3]
+    np.testing.assert_allclose(solved.camera_to_base(flange), flange @ solved.T)
+    with pytest.raises(CalibrationError, match="eye-in-hand calibration gives the camera pose only with the flange"):
+        solved.camera_to_base()
+
+    wrong = tmp_path / "wrong.json"
+    p = run("solve", views, "--setup", "eye-in-hand", "--out", wrong, "--dictionary", "DICT_5X5_100")
+    assert p.returncode == 1 and not wrong.exists()
+    error = [ln for ln in p.stderr.splitlines() if ln.startswith("dp3-calibrate: error:")]
+    assert len(error) == 1 and "not found in any of the 11 images" in error[0] and "--dictionary" in error[0]
+    p = run("solve", tmp_path / "nowhere", "--setup", "eye-to-hand", "--out", wrong)
+    assert p.returncode == 1 and "views.json" in p.stderr and "does not exist" in p.stderr
+
+
+@pytest.mark.parametrize("suffix", [".png", ".pdf"])
+def test_printable_board_has_its_stated_size(tmp_path, suffix):
+    out = tmp_path / f"board{suffix}"
+    p = run("board", "--out", out, "--squares", "6x4", "--square-mm", "30", "--marker-mm", "22", "--dpi", "200")
+    assert p.returncode == 0, p.stderr
+    assert "--squares 6x4 --square-mm 30 --marker-mm 22 --dictionary DICT_5X5_100" in p.stdout
+    px = round(0.030 / 0.0254 * 200)  # pixels per square
+    width_px, height_px = 6 * px + px, 4 * px + px  # half a square of margin on each side
+    if suffix == ".png":
+        from PIL import Image
+
+        im = Image.open(out)
+        assert im.size == (width_px, height_px)
+        assert im.info["dpi"] == pytest.approx((200, 200), abs=0.01)
+    else:
+        box = re.search(rb"/MediaBox \[ ?0 0 ([\d.]+) ([\d.]+) ?\]", out.read_bytes())
+        assert box, "the PDF states its page size"
+        assert float(box[1]) == pytest.approx(width_px / 200 * 72, abs=0.5)  # points
+        assert float(box[2]) == pytest.approx(height_px / 200 * 72, abs=0.5)
+
+
+def test_board_image_is_the_geometry_the_detector_assumes():
+    """Seen straight on, the generated image gives the pose a pinhole camera at the matching distance would."""
+    board = CharucoBoard((6, 4), 0.03, 0.022, "DICT_5X5_100")
+    px, margin, f = 100, 50, 800.0
+    image = board.image(px_per_square=px, margin=margin)
+    K = np.array([[f, 0.0, 0.0], [0.0, f, 0.0], [0.0, 0.0, 1.0]])
+    view = detect_board(board, image, K)
+    assert view is not None and len(view.ids) == 5 * 3  # every interior corner
+    # px pixels per square = f · square / z  →  the board lies at z = f · square / px, facing the camera, and its
+    # origin (outer corner) sits at the margin.
+    z = f * board.square / px
+    np.testing.assert_allclose(view.T_camera_board[:3, 3], [margin * z / f, margin * z / f, z], atol=2e-4)
+    facing = np.eye(4)
+    facing[:3, 3] = view.T_camera_board[:3, 3]
+    assert pose_error(view.T_camera_board, facing)[1] < 0.2  # board axes along the image's x, y and depth
+    assert view.reprojection_px < 0.3
+
+
+def test_bad_boards_and_files_are_refused(tmp_path):
+    with pytest.raises(CalibrationError, match="smaller than the square"):
+        CharucoBoard((7, 5), 0.03, 0.04)
+    with pytest.raises(CalibrationError, match="unknown ArUco dictionary 'DICT_9X9'"):
+        CharucoBoard(dictionary="DICT_9X9")
+    with pytest.raises(CalibrationError, match="has 60 markers; DICT_4X4_50 has only 50"):
+        CharucoBoard((11, 11), dictionary="DICT_4X4_50")
+    p = run("board", "--out", tmp_path / "b.png", "--squares", "seven")
+    assert p.returncode == 1 and "--squares must look like 7x5" in p.stderr
+
+    path = tmp_path / "calib.json"
+    with pytest.raises(CalibrationError, match="does not exist; make one with dp3-calibrate"):
+        Calibration.load(path)
+    path.write_text("{not json")
+    with pytest.raises(CalibrationError, match="cannot be read as JSON"):
+        Calibration.load(path)
+    good = Calibration("eye_to_hand", np.eye(4), np.eye(3), np.zeros(5), 640, 480, CharucoBoard(), {"x": 1.0}, 10)
+    good.save(path)
+    assert Calibration.load(path).T.tolist() == np.eye(4).tolist()
+    doc = json.loads(path.read_text())
+    doc["T_base_camera"][0][0] = 2.0
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationError, match="not a rigid 4×4 transform"):
+        Calibration.load(path)
+    del doc["intrinsics"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationError, match="lacks or garbles field 'intrinsics'"):
+        Calibration.load(path)
