@@ -57,6 +57,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scripted: execute the expert's actions with a smooth random TCP offset of M metres (std) "
                          "while recording its own actions (noise-injected demonstrations)")
     ap.add_argument("--no-mcap", action="store_true", help="do not write the raw MCAP session log")
+    ap.add_argument("--camera", default="sim",
+                    help="depth camera: sim (default, the task's simulated camera), realsense (the first connected "
+                         "RealSense), realsense:SERIAL, or realsense-file:PATH (a RealSense recording played back); "
+                         "a real camera needs --calibration")
+    ap.add_argument("--calibration", metavar="FILE", help="dp3-calibrate file placing a real camera in the base frame")
+    ap.add_argument("--camera-filters", default="", metavar="LIST",
+                    help="real camera: comma-separated RealSense post-processing filters applied to depth, in order "
+                         "(decimation, threshold, spatial, temporal, hole_filling)")
     ap.add_argument("--width", type=int, default=84, help="depth camera width (px)")
     ap.add_argument("--height", type=int, default=84, help="depth camera height (px)")
     ap.add_argument("--rgb", action="store_true", help="also record RGB images (data/img)")
@@ -101,10 +109,17 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--expert-noise must be in [0, 0.1) metres, got {args.expert_noise}")
     if args.expert_noise and source != "scripted":
         raise ValueError("--expert-noise perturbs the scripted expert; it needs --source scripted")
+    camera_source = None if args.camera == "sim" else args.camera
+    if camera_source and args.workers > 1:
+        raise ValueError(f"--camera {args.camera} is one device: record with --workers 1")
+    if args.calibration and not camera_source:
+        raise ValueError("--calibration places a real camera; the simulated camera (--camera sim) needs none")
     out = Path(args.out or f"data/{task_name}.zarr")
     config = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
                         num_points=args.num_points,
-                        terminate_on_success=source == "scripted" and args.scripted_until == "success")
+                        terminate_on_success=source == "scripted" and args.scripted_until == "success",
+                        camera_source=camera_source, calibration=args.calibration,
+                        camera_filters=tuple(f for f in args.camera_filters.split(",") if f))
     task = make_task(task_name, robot.name, config)
     driver = _hand_driver(args, task) if source == "hand" else None  # before the store: a bad source changes nothing
     meta = dataset_metadata(task)

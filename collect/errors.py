@@ -33,3 +33,7 @@ class RobotModelError(WorkcellError, ValueError):
 
 class CalibrationError(WorkcellError, ValueError):
     """A calibration that cannot be made or read: too few or too similar poses, no board seen, a bad file."""
+
+
+class CameraSourceError(WorkcellError, ValueError):
+    """A camera source that cannot deliver frames: no camera, an unknown serial, a recording without depth."""

@@ -193,7 +193,8 @@ def _stamp_ns(msg: Any, log_time: int) -> int:
     return int(log_time)
 
 
-def _image(msg: Any, where: str) -> np.ndarray:
+def decode_image(msg: Any, where: str) -> np.ndarray:
+    """A ``sensor_msgs/Image`` as an array: depth in metres (float32; 16UC1 is millimetres), colour as RGB uint8."""
     enc = msg.encoding.lower()
     dtype = {"16uc1": "<u2", "mono16": "<u2", "32fc1": "<f4", "rgb8": "u1", "bgr8": "u1"}.get(enc)
     if dtype is None:
@@ -320,9 +321,9 @@ def ros2_episode(path: str | os.PathLike, mapping: TopicMap) -> tuple[dict[str, 
         where = f"{p} {mapping.topics[k]} ({k})"
         for msg in held(k):
             if k == "depth":
-                frames["depth"].append(_image(msg, where))
+                frames["depth"].append(decode_image(msg, where))
             elif k == "rgb":
-                frames["img"].append(_image(msg, where))
+                frames["img"].append(decode_image(msg, where))
             elif k == "point_cloud":
                 pts = _pointcloud2(msg, where)
                 frames["point_cloud"].append(proc(pts @ ext[:3, :3].T + ext[:3, 3]))

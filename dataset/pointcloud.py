@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
 from dp3_toolkit.dataset.errors import InvalidCropError, InvalidPointCountError
 
 
@@ -200,6 +199,13 @@ def backproject(
     valid = np.isfinite(z) & (z > 0)
     z = np.where(valid, z, 0.0)
     cam = rays.reshape(-1, 3) * z[:, None]
-    ext = np.asarray(extrinsics, dtype=np.float64)
-    world = cam @ ext[:3, :3].T + ext[:3, 3]
-    return world.astype(np.float32), valid
+    return rigid_transform(cam, np.asarray(extrinsics, dtype=np.float64)).astype(np.float32), valid
+
+
+def rigid_transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """``points @ R.T + t`` for (N, 3) points and a 4×4 ``T``, computed column by column: a BLAS matrix product
+    of N×3 by 3×3 gains nothing from threads and, on a machine whose cores are busy (training beside recording),
+    its threads waiting for each other made it 10× slower."""
+    R, t = T[:3, :3], T[:3, 3]
+    x, y, z = points[:, 0:1], points[:, 1:2], points[:, 2:3]
+    return x * R[:, 0] + y * R[:, 1] + z * R[:, 2] + t

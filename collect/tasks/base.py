@@ -11,17 +11,21 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import mujoco
 import numpy as np
 
 from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
-from dp3_toolkit.collect.errors import UnknownTaskError, WorkcellError
+from dp3_toolkit.collect.camera_source import CameraSource, frame_points as _frame_points
+from dp3_toolkit.collect.errors import CalibrationError, CameraSourceError, UnknownTaskError, WorkcellError
 from dp3_toolkit.collect.ik import ArmIK
 from dp3_toolkit.dataset.pointcloud import PROCESSING_KEY, CropBox, PointCloudConfig, PointCloudProcessor
 from dp3_toolkit.collect.robots import Robot, get_robot
 from dp3_toolkit.collect.rotations import look_at_xyaxes, matrix_to_rotvec, rotvec_to_matrix
+
+if TYPE_CHECKING:
+    from dp3_toolkit.collect.calibration import Calibration
 
 ROBOT_PREFIX = "robot/"
 
@@ -44,6 +48,11 @@ class TaskConfig:
     physics_dt: float = 0.002
     render: bool = True
     terminate_on_success: bool = True
+    #: A real camera instead of the simulated one (`camera_source.open_camera`: ``realsense``, ``realsense:SERIAL``,
+    #: ``realsense-file:PATH``), placed in the base frame by ``calibration`` (a dp3-calibrate file).
+    camera_source: str | None = None
+    calibration: str | None = None
+    camera_filters: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not (self.control_hz > 0) or self.control_hz > 1.0 / self.physics_dt:
@@ -55,6 +64,9 @@ class TaskConfig:
             raise WorkcellError(f"action_mode must be 'absolute' or 'delta', got {self.action_mode!r}")
         if self.max_steps is not None and self.max_steps <= 0:
             raise WorkcellError(f"max_steps must be positive, got {self.max_steps!r}")
+        if self.camera_source and not self.calibration:
+            raise WorkcellError(f"the real camera {self.camera_source!r} needs a calibration file (dp3-calibrate) "
+                                f"so that its clouds are in the robot base frame: pass --calibration calib.json")
         if self.use_rgb_cloud and not self.camera.rgb:
             object.__setattr__(self, "camera", replace(self.camera, rgb=True))
 
@@ -101,7 +113,9 @@ class Task(ABC):
         self.ik = ArmIK(self.robot)
         _, self.home_rotation = self.ik.forward(np.asarray(r.arm_home))
         self.camera: DepthCamera | None = None
-        if self.config.render:
+        self.external: CameraSource | None = None  # a real camera, when the config names one
+        self.calibration: Calibration | None = None
+        if self.config.render and not self.config.camera_source:
             self.camera = DepthCamera(self.model, "front", self.config.camera)
         self.pointcloud = PointCloudProcessor(
             PointCloudConfig(
@@ -114,6 +128,8 @@ class Task(ABC):
                 fps=self.config.fps,
             )
         )
+        if self.config.render and self.config.camera_source:
+            self._open_external()
         self.rng = np.random.default_rng()
         self.seed: int | None = None
         self.steps = 0
@@ -279,6 +295,50 @@ class Task(ABC):
             return pos, rot, cur[6:] + tool
         return pos, rotvec_to_matrix(rotvec) @ self.home_rotation, tool
 
+    # ---- a real camera ------------------------------------------------------------------------------------------
+    def _open_external(self) -> None:
+        from dp3_toolkit.collect.calibration import Calibration
+        from dp3_toolkit.collect.camera_source import open_camera
+
+        cal = Calibration.load(self.config.calibration)
+        fixed = cal.camera_to_base() if cal.setup == "eye_to_hand" else None
+        src = open_camera(self.config.camera_source, fixed, self.config.camera_filters)
+        first = src.peek()
+        if first is None:
+            src.close()
+            raise CameraSourceError(f"camera {self.config.camera_source!r} delivered no frame")
+        h, w = first.depth.shape
+        if (w, h) != (cal.width, cal.height) or not np.allclose(first.intrinsics, cal.intrinsics, rtol=0.01, atol=0.5):
+            src.close()
+            raise CalibrationError(
+                f"calibration {self.config.calibration} was made for a {cal.width}×{cal.height} image with "
+                f"fx {cal.intrinsics[0, 0]:.1f}, fy {cal.intrinsics[1, 1]:.1f}, but camera "
+                f"{self.config.camera_source!r} delivers depth on a {w}×{h} grid with fx {first.intrinsics[0, 0]:.1f}, "
+                f"fy {first.intrinsics[1, 1]:.1f}: calibrate that stream (dp3-calibrate) or record at the "
+                f"calibrated resolution and alignment")
+        if self.config.camera.rgb and first.color is None:
+            src.close()
+            raise CameraSourceError(f"camera {self.config.camera_source!r} gives no colour on the depth grid (no "
+                                    f"colour stream, or alignment off): drop --rgb or record colour")
+        self.external, self.calibration, self._external_frames = src, cal, 0
+
+    def _observe_external(self, obs: dict[str, np.ndarray]) -> None:
+        from dp3_toolkit.collect.camera_source import frame_cloud
+
+        frame = self.external.read()
+        if frame is None:
+            raise CameraSourceError(f"camera {self.config.camera_source!r}: the recording ended after "
+                                    f"{self._external_frames} frames")
+        self._external_frames += 1
+        pos, rot = self.tcp_pose()
+        flange = np.eye(4)
+        flange[:3, :3], flange[:3, 3] = rot, pos
+        T = self.calibration.camera_to_base(flange)
+        obs["depth"] = frame.depth
+        if self.config.camera.rgb:
+            obs["rgb"] = frame.color
+        obs["point_cloud"] = self.pointcloud(*_frame_points(frame, T, self.pointcloud.config.use_rgb))
+
     # ---- observation --------------------------------------------------------------------------------------------
     def arm_q(self) -> np.ndarray:
         """The arm's joint positions, in the robot's ``arm_joints`` order."""
@@ -309,7 +369,9 @@ class Task(ABC):
             "joint_pos": self.data.qpos[self._joint_qadr].astype(np.float32),
             "joint_vel": self.data.qvel[self._joint_dadr].astype(np.float32),
         }
-        if self.camera is not None:
+        if self.external is not None:
+            self._observe_external(obs)
+        elif self.camera is not None:
             depth = self.camera.render_depth(self.data)
             points, valid = self.camera.backproject(depth, self.camera.extrinsics(self.data))
             colors = None
@@ -331,6 +393,19 @@ class Task(ABC):
         if self.camera is not None:
             cam["intrinsics"] = self.camera.intrinsics.tolist()
             cam["extrinsics"] = self.camera.extrinsics(self.data).tolist()
+        if self.external is not None:
+            first = self.external.peek() or self.external.read()
+            cal = self.calibration
+            cam = {"name": self.config.camera_source, "source": self.external.info,
+                   "width": int(first.depth.shape[1]) if first is not None else cal.width,
+                   "height": int(first.depth.shape[0]) if first is not None else cal.height,
+                   "intrinsics": (first.intrinsics if first is not None else cal.intrinsics).tolist(),
+                   "calibration": {"path": str(self.config.calibration), "setup": cal.setup, "date": cal.date,
+                                   "residuals": cal.residuals, "n_poses": cal.n_poses}}
+            if cal.setup == "eye_to_hand":
+                cam["extrinsics"] = cal.camera_to_base().tolist()
+            else:
+                cam["T_flange_camera"] = cal.T.tolist()
         joint_names = [*self.robot.roles.arm_joints, *self.robot.roles.tool_joints]
         return {
             "task": self.name,
@@ -354,6 +429,9 @@ class Task(ABC):
         if self.camera is not None:
             self.camera.close()
             self.camera = None
+        if self.external is not None:
+            self.external.close()
+            self.external = None
 
     def __enter__(self) -> Task:
         return self

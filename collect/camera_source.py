@@ -1,0 +1,174 @@
+"""`CameraSource`: where depth frames come from — the simulated camera, a RealSense, or a recording — behind one
+small interface, and `frame_cloud`, the one way a frame becomes a processed point cloud.
+
+A `CameraFrame` holds metric z-depth (0 = no return), the OpenCV intrinsics of the stream the depth is expressed
+in (the colour stream's once depth is aligned to colour), optional RGB on the same pixel grid, a timestamp in
+seconds and, when known, the camera-to-base extrinsics (OpenCV axes). Every source's clouds go through
+`dataset.pointcloud` (crop, voxel, outliers, FPS) exactly like the simulator's, so a dataset's
+``point_cloud_processing`` record means the same thing whatever recorded it. The RealSense source is in
+`collect/realsense.py` (imported only when chosen).
+"""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from dp3_toolkit.collect.errors import CameraSourceError
+from dp3_toolkit.dataset.pointcloud import PointCloudProcessor, backproject
+
+
+@dataclass
+class CameraFrame:
+    """One depth frame, with what it takes to turn it into points."""
+
+    depth: np.ndarray  # (H, W) float32, metres along the optical axis; 0 where there is no return
+    intrinsics: np.ndarray  # (3, 3) OpenCV K of the pixel grid ``depth`` lives on
+    timestamp: float  # seconds, the source's clock
+    color: np.ndarray | None = None  # (H, W, 3) uint8 RGB on the same grid, if recorded
+    extrinsics: np.ndarray | None = None  # (4, 4) camera-to-base, if the source knows it
+    index: int = 0  # frame number within the source
+    rays: np.ndarray | None = None  # (H, W, 3) unit-z rays per pixel when the lens is distorted (else from K)
+
+
+class CameraSource(ABC):
+    """A stream of `CameraFrame` s. ``info`` describes the device and its settings (stored in dataset metadata)."""
+
+    info: dict[str, Any]
+    _peeked: CameraFrame | None = None
+
+    @abstractmethod
+    def _read(self) -> CameraFrame | None:
+        """The source's next frame (subclasses)."""
+
+    def read(self) -> CameraFrame | None:
+        """The next frame; None when a recording has ended (a live camera blocks until the next one)."""
+        frame, self._peeked = self._peeked, None
+        return frame if frame is not None else self._read()
+
+    def peek(self) -> CameraFrame | None:
+        """The frame the next `read` returns, without consuming it (what a dataset's metadata is made from)."""
+        if self._peeked is None:
+            self._peeked = self._read()
+        return self._peeked
+
+    def __iter__(self) -> Iterator[CameraFrame]:
+        while (frame := self.read()) is not None:
+            yield frame
+
+    def close(self) -> None:
+        """Release the device or file."""
+
+    def __enter__(self) -> CameraSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def frame_points(frame: CameraFrame, extrinsics: np.ndarray, use_rgb: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Exact back-projection of the frame's valid depth pixels into the base frame (with their colours)."""
+    points, valid = backproject(frame.depth, frame.intrinsics, extrinsics, rays=frame.rays)
+    colors = None if frame.color is None or not use_rgb else frame.color.reshape(-1, 3)[valid]
+    return points[valid], colors
+
+
+def frame_cloud(frame: CameraFrame, processor: PointCloudProcessor, extrinsics: np.ndarray | None = None
+                ) -> np.ndarray:
+    """The processed cloud of ``frame``: `frame_points` with ``extrinsics`` (else the frame's own), then the
+    processor's crop, filters and FPS."""
+    T = extrinsics if extrinsics is not None else frame.extrinsics
+    if T is None:
+        raise CameraSourceError("this frame has no camera-to-base transform: pass a calibration (dp3-calibrate) or "
+                                "extrinsics")
+    return processor(*frame_points(frame, T, processor.config.use_rgb))
+
+
+class MujocoCameraSource(CameraSource):
+    """The simulated task camera: renders the task's current state on every `read`."""
+
+    def __init__(self, task: Any) -> None:
+        if task.camera is None:
+            raise CameraSourceError("the task was built with render=False; it has no camera to read")
+        self.task = task
+        self._n = 0
+        cfg = task.config.camera
+        self.info = {"kind": "mujoco", "name": task.camera.camera_name, "width": cfg.width, "height": cfg.height,
+                     "rgb": bool(cfg.rgb)}
+
+    def _read(self) -> CameraFrame:
+        cam, data = self.task.camera, self.task.data
+        color = cam.render_rgb(data) if self.task.config.camera.rgb else None
+        frame = CameraFrame(cam.render_depth(data), cam.intrinsics, float(data.time), color, cam.extrinsics(data),
+                            self._n)
+        self._n += 1
+        return frame
+
+
+class McapCameraSource(CameraSource):
+    """Depth (and optional colour) from a ROS 2 MCAP recording: ``sensor_msgs/Image`` depth (16UC1 mm or 32FC1 m)
+    with its ``sensor_msgs/CameraInfo`` — the decoding `dp3-dataset import` uses."""
+
+    def __init__(self, path: str | os.PathLike, depth_topic: str, camera_info_topic: str,
+                 color_topic: str | None = None, extrinsics: np.ndarray | None = None) -> None:
+        from dp3_toolkit.dataset.mcap_import import McapImportError, TopicMap, decode_image, read_ros2
+
+        topics = {"depth": depth_topic, "camera_info": camera_info_topic}
+        if color_topic:
+            topics["rgb"] = color_topic
+        try:
+            streams = read_ros2(path, TopicMap(topics=topics))
+        except McapImportError as exc:
+            raise CameraSourceError(str(exc)) from None
+        for k, msgs in streams.items():
+            if not msgs:
+                raise CameraSourceError(f"{path}: no messages on {topics[k]!r} ({k}); it is not a depth recording "
+                                        f"with these topics")
+        info = streams["camera_info"][0][1]
+        self._K = np.asarray(info.k, float).reshape(3, 3)
+        self._depth = streams["depth"]
+        self._color = streams.get("rgb", [])
+        self._decode = decode_image
+        self._where = str(path)
+        self._extrinsics = None if extrinsics is None else np.asarray(extrinsics, float)
+        self._i = 0
+        self.info = {"kind": "mcap", "path": str(path), "topics": topics, "width": int(info.width),
+                     "height": int(info.height), "distortion_model": str(getattr(info, "distortion_model", ""))}
+
+    def _read(self) -> CameraFrame | None:
+        if self._i >= len(self._depth):
+            return None
+        stamp, msg = self._depth[self._i]
+        depth = self._decode(msg, f"{self._where} depth")
+        color = None
+        if self._color:  # the colour image nearest in time
+            j = int(np.argmin([abs(s - stamp) for s, _ in self._color]))
+            color = self._decode(self._color[j][1], f"{self._where} rgb")
+            if color.shape[:2] != depth.shape:
+                raise CameraSourceError(f"{self._where}: colour {color.shape[:2]} and depth {depth.shape} images are "
+                                        f"not on one pixel grid (register depth to colour when recording)")
+        frame = CameraFrame(depth, self._K, stamp / 1e9, color, self._extrinsics, self._i)
+        self._i += 1
+        return frame
+
+
+def open_camera(spec: str, extrinsics: np.ndarray | None = None, filters: tuple[str, ...] = (),
+                align_to_color: bool = True) -> CameraSource:
+    """A source from a ``--camera`` value: ``realsense`` (the first connected camera), ``realsense:SERIAL``, or
+    ``realsense-file:PATH`` (a recording played back)."""
+    kind, _, arg = spec.partition(":")
+    if kind in ("realsense", "realsense-file"):
+        from dp3_toolkit.collect.realsense import RealSenseConfig, RealSenseSource
+
+        config = RealSenseConfig(filters=tuple(filters), align_to_color=align_to_color)
+        if kind == "realsense-file":
+            if not arg:
+                raise CameraSourceError("--camera realsense-file:PATH needs the recording's path")
+            return RealSenseSource.open_recording(arg, config, extrinsics=extrinsics)
+        return RealSenseSource.open_device(arg or None, config, extrinsics=extrinsics)
+    raise CameraSourceError(f"unknown camera {spec!r}: use sim, realsense, realsense:SERIAL or realsense-file:PATH")

@@ -1,0 +1,186 @@
+"""Camera sources: RealSense recordings written by pyrealsense2 itself (software device + recorder) and played back
+through `RealSenseSource` (frames, depth scale, intrinsics, extrinsics, timestamps, device info; colour-aligned
+depth unprojected with the colour intrinsics; the SDK's filters; our projection against the SDK's), the simulated
+camera as a source (the same cloud the task observes), a ROS 2 MCAP recording as a source, and the refusals."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyrealsense2 as rs
+import pytest
+from dp3_toolkit.collect.camera_source import CameraFrame, McapCameraSource, MujocoCameraSource, frame_cloud
+from dp3_toolkit.collect.errors import CameraSourceError
+from dp3_toolkit.collect.realsense import (
+    RealSenseConfig,
+    RealSenseSource,
+    StreamIntrinsics,
+    choose_serial,
+    project,
+    rays,
+)
+from dp3_toolkit.collect.rotations import rotvec_to_matrix
+from dp3_toolkit.dataset.pointcloud import PointCloudConfig, PointCloudProcessor
+from realsense_helpers import intrinsics, write_recording
+
+N, H, W, FPS = 6, 48, 64, 30
+PLANE_N = np.array([0.15, -0.2, 1.0]) / np.linalg.norm([0.15, -0.2, 1.0])  # a tilted wall in the depth camera
+PLANE_D = 0.8
+
+
+def plane_depth(intr: StreamIntrinsics, step: int = 0) -> np.ndarray:
+    """z-depth of the plane n·p = d (moved 1 cm further per frame) seen through ``intr``."""
+    r = rays(intr)
+    return (PLANE_D + 0.01 * step) / (r @ PLANE_N)
+
+
+def plane_residual(points_depth_frame: np.ndarray, step: int = 0) -> np.ndarray:
+    return np.abs(points_depth_frame @ PLANE_N - (PLANE_D + 0.01 * step))
+
+
+D_INTR = intrinsics(W, H, 60.0, 60.0, 31.5, 23.5)
+C_INTR = intrinsics(W, H, 75.0, 74.0, 33.0, 22.0)
+T_CD = np.eye(4)
+T_CD[:3, :3] = rotvec_to_matrix(np.array([0.0, math.radians(2.0), 0.0]))
+T_CD[:3, 3] = [0.015, 0.0, 0.0]  # the colour lens 15 mm beside the depth origin, turned 2°
+
+
+def recording(tmp_path, color=True, depth=True, patch=False):
+    d = StreamIntrinsics.from_rs(D_INTR)
+    raw = np.stack([np.round(plane_depth(d, i) / 0.001) for i in range(N)]).astype(np.uint16)
+    if patch:
+        raw[:, 20:26, 30:36] = 0  # a hole for the hole-filling filter
+    rgb = np.random.default_rng(0).integers(0, 256, (N, H, W, 3), dtype=np.uint8)
+    path = write_recording(tmp_path / "cam.db3", raw if depth else None, rgb if color else None, D_INTR, C_INTR, T_CD,
+                           FPS)
+    return path, raw, rgb
+
+
+def test_playback_keeps_depth_scale_intrinsics_timestamps_and_device_info(tmp_path):
+    path, raw, _ = recording(tmp_path)
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = rotvec_to_matrix(np.array([0.3, -0.2, 0.1]))
+    T_base_cam[:3, 3] = [1.0, 0.2, 0.5]
+    with RealSenseSource.open_recording(path, RealSenseConfig(align_to_color=False), extrinsics=T_base_cam) as src:
+        frames = list(src)
+    assert [f.index for f in frames] == list(range(N))  # every frame, once, in order
+    np.testing.assert_allclose([f.timestamp for f in frames], np.arange(N) / FPS, atol=1e-6)
+    d = StreamIntrinsics.from_rs(D_INTR)
+    for i, f in enumerate(frames):
+        np.testing.assert_array_equal(f.depth, raw[i].astype(np.float32) * np.float32(src.info["depth_scale"]))
+        np.testing.assert_array_equal(f.intrinsics, d.K)
+        assert f.color is None  # unaligned colour is not on the depth grid
+    assert src.info["serial_number"] == "123456789012" and src.info["firmware_version"] == "5.16.0.1"
+    assert src.info["depth_scale"] == pytest.approx(0.001)
+    np.testing.assert_allclose(src.info["T_color_depth"], T_CD, atol=1e-6)
+    assert src.info["settings"]["align_to_color"] is False
+    # The processed cloud: exact back-projection into the base frame, then crop + FPS — every point on the wall.
+    proc = PointCloudProcessor(PointCloudConfig(num_points=256))
+    cloud = frame_cloud(frames[2], proc)
+    assert cloud.shape == (256, 3)
+    in_cam = (cloud - T_base_cam[:3, 3]) @ T_base_cam[:3, :3]
+    assert plane_residual(in_cam, 2).max() < 0.6e-3  # 1 mm depth steps
+    with pytest.raises(CameraSourceError, match="no camera-to-base transform"):
+        frame_cloud(CameraFrame(frames[0].depth, frames[0].intrinsics, 0.0), proc)
+
+
+def test_aligned_depth_is_unprojected_with_the_colour_intrinsics(tmp_path):
+    path, raw, rgb = recording(tmp_path)
+    with RealSenseSource.open_recording(path) as src:
+        frames = list(src)
+    assert len(frames) == N
+    c = StreamIntrinsics.from_rs(C_INTR)
+    T_dc = np.linalg.inv(np.asarray(src.info["T_color_depth"]))
+    for i, f in enumerate(frames):
+        np.testing.assert_array_equal(f.intrinsics, c.K)  # the grid the depth now lives on
+        np.testing.assert_array_equal(f.color, rgb[i])  # the colour frame recorded at the same time
+        valid = f.depth.reshape(-1) > 0
+        assert valid.mean() > 0.85  # the wall fills the colour view except a border the depth camera does not see
+        pts_c = rays(c).reshape(-1, 3)[valid] * f.depth.reshape(-1, 1)[valid]
+        pts_d = pts_c @ T_dc[:3, :3].T + T_dc[:3, 3]
+        # Every aligned pixel is a point of the wall: the footprint splat keeps each within half a depth pixel.
+        assert np.median(plane_residual(pts_d, i)) < 1e-3 and plane_residual(pts_d, i).max() < 6e-3
+    # The official real-robot code's mistake — colour-aligned depth unprojected with the depth intrinsics — puts
+    # the same pixels about a centimetre off the wall.
+    valid = frames[0].depth.reshape(-1) > 0
+    z = frames[0].depth.reshape(-1, 1)[valid]
+    right = (rays(c).reshape(-1, 3)[valid] * z) @ T_dc[:3, :3].T + T_dc[:3, 3]
+    wrong = (rays(StreamIntrinsics.from_rs(D_INTR)).reshape(-1, 3)[valid] * z) @ T_dc[:3, :3].T + T_dc[:3, 3]
+    assert np.median(plane_residual(wrong)) > max(5e-3, 10 * np.median(plane_residual(right)))
+
+
+@pytest.mark.parametrize("model", ["none", "brown_conrady", "modified_brown_conrady", "inverse_brown_conrady"])
+def test_projection_and_deprojection_match_the_sdk(model):
+    coeffs = (0.0,) * 5 if model == "none" else (0.08, -0.04, 0.0015, -0.001, 0.01)
+    ri = intrinsics(640, 480, 610.0, 608.0, 321.5, 243.0, model, coeffs)
+    ours = StreamIntrinsics.from_rs(ri)
+    pts = np.random.default_rng(1).uniform([-0.3, -0.2, 0.4], [0.3, 0.2, 1.2], (200, 3))
+    sdk = np.array([rs.rs2_project_point_to_pixel(ri, p.tolist()) for p in pts])
+    np.testing.assert_allclose(project(pts, ours), sdk, atol=2e-3)
+    r = rays(ours)
+    for u, v in [(0, 0), (100, 400), (321, 243), (639, 479), (600, 20)]:
+        np.testing.assert_allclose(r[v, u], rs.rs2_deproject_pixel_to_point(ri, [float(u), float(v)], 1.0),
+                                   atol=1e-4)
+
+
+def test_sdk_filters_run_on_replayed_depth(tmp_path):
+    path, raw, _ = recording(tmp_path, patch=True)
+    with RealSenseSource.open_recording(path, RealSenseConfig(align_to_color=False, filters=("decimation",))) as src:
+        f = src.read()
+    assert f.depth.shape == (H // 2, W // 2)
+    assert f.intrinsics[0, 0] == pytest.approx(30.0, rel=0.02)  # the decimated stream's own intrinsics
+    with RealSenseSource.open_recording(path, RealSenseConfig(align_to_color=False, filters=("hole_filling",))) as src:
+        f = src.read()
+    assert raw[0, 20:26, 30:36].max() == 0 and (f.depth[20:26, 30:36] > 0).all()
+    cfg = RealSenseConfig(align_to_color=False, filters=("threshold",), min_depth=0.1, max_depth=0.75)
+    with RealSenseSource.open_recording(path, cfg) as src:
+        f = src.read()
+    plain = raw[0] * 0.001
+    assert (f.depth[(plain > 0.76)] == 0).all() and (f.depth[(plain < 0.74) & (plain > 0)] > 0).all()
+    with pytest.raises(CameraSourceError, match="unknown RealSense filter"):
+        RealSenseConfig(filters=("median",))
+
+
+def test_missing_camera_unknown_serial_and_recordings_without_depth_are_refused(tmp_path):
+    with pytest.raises(CameraSourceError, match="no RealSense camera is connected"):
+        RealSenseSource.open_device()  # this machine has none
+    with pytest.raises(CameraSourceError, match="no RealSense with serial '999' is connected; connected: 123, 456"):
+        choose_serial(["456", "123"], "999")
+    assert choose_serial(["456", "123"], None) == "123"
+    with pytest.raises(CameraSourceError, match="does not exist"):
+        RealSenseSource.open_recording(tmp_path / "none.db3")
+    junk = tmp_path / "junk.db3"
+    junk.write_bytes(b"not a recording" * 100)
+    with pytest.raises(CameraSourceError, match="is not a RealSense recording"):
+        RealSenseSource.open_recording(junk)
+    path, _, _ = recording(tmp_path, depth=False)
+    with pytest.raises(CameraSourceError, match="has no depth stream"):
+        RealSenseSource.open_recording(path)
+
+
+def test_simulated_camera_source_gives_the_tasks_own_cloud():
+    from dp3_toolkit.collect import CameraConfig, TaskConfig, make_task
+
+    task = make_task("lift", "gripper", TaskConfig(camera=CameraConfig(84, 84), num_points=512))
+    obs, _ = task.reset(seed=4)
+    frame = MujocoCameraSource(task).read()
+    np.testing.assert_array_equal(frame.depth, obs["depth"])
+    np.testing.assert_array_equal(frame_cloud(frame, task.pointcloud), obs["point_cloud"])
+    task.close()
+
+
+def test_mcap_recording_as_a_source(tmp_path):
+    from test_mcap import _sim_bag
+
+    bag = tmp_path / "cam.mcap"
+    truth, ext, _ = _sim_bag(bag, steps=4, with_cloud=False)
+    src = McapCameraSource(bag, "/camera/depth/image_raw", "/camera/depth/camera_info", extrinsics=ext)
+    frames = list(src)
+    assert len(frames) == 12  # 4 control steps × 3 camera frames
+    np.testing.assert_allclose(np.diff([f.timestamp for f in frames]), [1 / 30, 1 / 30, 0.1 - 2 / 30] * 3 + [1 / 30] * 2,
+                               atol=1e-6)
+    np.testing.assert_allclose(frames[3].depth, np.round(truth[1]["depth"] * 1000) / 1000, atol=1e-6)
+    assert src.info["width"] == 64 and frames[0].intrinsics.shape == (3, 3)
+    with pytest.raises(CameraSourceError, match="none of the mapped topics"):
+        McapCameraSource(bag, "/nope", "/nope_info")

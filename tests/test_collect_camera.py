@@ -1,0 +1,103 @@
+"""dp3-collect with a real camera: a RealSense recording written by pyrealsense2 replaces the simulated camera
+beside the simulated robot; its clouds are the recording's depth placed by the calibration file and processed like
+simulated ones, the dataset records the device and the calibration, and a missing camera, a missing or mismatched
+calibration and a recording that ends too early are refused."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from dp3_toolkit.collect.calibration import Calibration, CharucoBoard
+from dp3_toolkit.collect.camera_source import frame_cloud
+from dp3_toolkit.collect.realsense import RealSenseSource, StreamIntrinsics, rays
+from dp3_toolkit.dataset.pointcloud import PointCloudProcessor, processing_from_attrs
+from dp3_toolkit.dataset.store import open_dataset
+from realsense_helpers import intrinsics, write_recording
+
+COLLECT = str(Path(sys.executable).parent / "dp3-collect")
+W, H = 64, 48
+COLOR = intrinsics(W, H, 70.0, 70.0, 31.5, 23.5)
+DEPTH = intrinsics(W, H, 60.0, 60.0, 31.5, 23.5)
+
+
+def camera_to_base() -> np.ndarray:
+    """A camera 1.2 m in front of the robot looking back at it (OpenCV axes: z forward, y down)."""
+    T = np.eye(4)
+    T[:3, :3] = np.stack([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]], axis=1)
+    T[:3, 3] = [1.2, 0.0, 0.3]
+    return T
+
+
+def make_recording(tmp_path: Path, frames: int) -> Path:
+    d = StreamIntrinsics.from_rs(DEPTH)
+    z = 0.75 / (rays(d) @ np.array([0.0, 0.3, 1.0]) / np.linalg.norm([0.0, 0.3, 1.0]))  # a tilted board
+    raw = np.repeat(np.round(z / 0.001).astype(np.uint16)[None], frames, axis=0)
+    raw[:, :, :8] = 0  # no return on the left edge
+    rgb = np.random.default_rng(0).integers(0, 256, (frames, H, W, 3), dtype=np.uint8)
+    T = np.eye(4)
+    T[0, 3] = 0.015
+    return write_recording(tmp_path / "table.db3", raw, rgb, DEPTH, COLOR, T, fps=30)
+
+
+def calibration(tmp_path: Path, K: np.ndarray, size=(W, H)) -> Path:
+    cal = Calibration("eye_to_hand", camera_to_base(), K, np.zeros(5), size[0], size[1], CharucoBoard(),
+                      {"reprojection_px": 0.1, "hand_eye_px": 0.2, "hand_eye_mm": 0.3, "hand_eye_deg": 0.05}, 12)
+    return cal.save(tmp_path / "calib.json")
+
+
+def run(*args):
+    return subprocess.run([COLLECT, *map(str, args)], capture_output=True, text=True, timeout=600, check=False,
+                          stdin=subprocess.DEVNULL)
+
+
+def test_collect_records_a_realsense_recording_beside_the_simulated_robot(tmp_path):
+    rec = make_recording(tmp_path, 130)
+    cal = calibration(tmp_path, StreamIntrinsics.from_rs(COLOR).K)
+    out = tmp_path / "real.zarr"
+    p = run("--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1", "--num-points", "128",
+            "--camera", f"realsense-file:{rec}", "--calibration", cal, "--out", out, "--no-mcap")
+    assert p.returncode == 0, p.stderr
+    ds = open_dataset(out)
+    ep = ds.episode(0)
+    n = len(ep["action"])
+    assert ds.n_episodes == 1 and n > 10
+    assert ep["depth"].shape == (n, H, W) and ep["point_cloud"].shape == (n, 128, 3)
+    cam = ds.attrs["camera"]
+    assert cam["source"]["serial_number"] == "123456789012" and cam["source"]["kind"] == "realsense"
+    assert cam["calibration"]["setup"] == "eye_to_hand" and cam["calibration"]["n_poses"] == 12
+    np.testing.assert_allclose(cam["intrinsics"], StreamIntrinsics.from_rs(COLOR).K)  # colour-aligned depth
+    np.testing.assert_allclose(cam["extrinsics"], camera_to_base())
+    # The stored clouds are the recording's frames, in order, through the dataset's own processing record.
+    proc = PointCloudProcessor(processing_from_attrs(ds.attrs))
+    with RealSenseSource.open_recording(rec, extrinsics=camera_to_base()) as src:
+        for i in range(n):
+            frame = src.read()
+            np.testing.assert_array_equal(ep["depth"][i], frame.depth)
+            np.testing.assert_array_equal(ep["point_cloud"][i], frame_cloud(frame, proc))
+    crop = np.array(ds.attrs["crop_box"])
+    real = ep["point_cloud"][0]
+    assert (real >= crop[0] - 1e-6).all() and (real <= crop[1] + 1e-6).all()
+
+
+def test_real_camera_refusals_leave_no_dataset(tmp_path):
+    rec = make_recording(tmp_path, 12)
+    out = tmp_path / "x.zarr"
+    base = ("--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1", "--no-mcap",
+            "--out", out)
+    p = run(*base, "--camera", "realsense", "--calibration", calibration(tmp_path, np.eye(3)))
+    assert p.returncode == 1 and "no RealSense camera is connected" in p.stderr and not out.exists()
+    p = run(*base, "--camera", f"realsense-file:{rec}")
+    assert p.returncode == 1 and "needs a calibration file" in p.stderr and not out.exists()
+    wrong = calibration(tmp_path, np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]), (640, 480))
+    p = run(*base, "--camera", f"realsense-file:{rec}", "--calibration", wrong)
+    assert p.returncode == 1 and "was made for a 640×480 image" in p.stderr and not out.exists()
+    p = run(*base, "--camera", f"realsense-file:{rec}", "--calibration", calibration(tmp_path,
+            StreamIntrinsics.from_rs(COLOR).K), "--workers", "2")
+    assert p.returncode == 1 and "--workers 1" in p.stderr
+    p = run(*base, "--camera", f"realsense-file:{rec}", "--calibration", calibration(tmp_path,
+            StreamIntrinsics.from_rs(COLOR).K))
+    assert p.returncode == 1 and "the recording ended after 12 frames" in p.stderr
+    assert not out.exists() or open_dataset(out).n_episodes == 0
