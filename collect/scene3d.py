@@ -163,12 +163,17 @@ def frame_workcell(server: viser.ViserServer, target=(0.5, 0.0, 0.12)) -> None:
     cam.up = (0.0, 0.0, 1.0)
 
 
-def add_crop_box(server: viser.ViserServer, low, high, name: str = "/crop_box", color=(255, 140, 0)):
+def crop_box_segments(low, high) -> np.ndarray:
+    """The 12 edges (12, 2, 3) of the axis-aligned box from ``low`` to ``high``."""
     lo, hi = np.asarray(low, float), np.asarray(high, float)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
-    segs = np.array([[corners[a], corners[b]] for a, b in edges], dtype=np.float32)
-    return server.scene.add_line_segments(name, segs, colors=color, thickness=2.0, thickness_units="screen")
+    return np.array([[corners[a], corners[b]] for a, b in edges], dtype=np.float32)
+
+
+def add_crop_box(server: viser.ViserServer, low, high, name: str = "/crop_box", color=(255, 140, 0)):
+    return server.scene.add_line_segments(name, crop_box_segments(low, high), colors=color, thickness=2.0,
+                                          thickness_units="screen")
 
 
 def matrix_to_wxyz(r: np.ndarray) -> tuple[float, float, float, float]:

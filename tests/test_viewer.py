@@ -210,3 +210,33 @@ def _official(tmp_path):
     path = tmp_path / "o.zarr"
     _official_store(path, with_img=False)
     return path
+
+
+def test_crop_box_is_edited_over_the_uncropped_depth_and_written_to_a_copy(recorded):
+    from dp3_toolkit.dataset.store import open_dataset
+
+    server, viewer, _ = serve(str(recorded), port=_port())
+    try:
+        assert viewer.can_edit_crop and len(viewer.crop_inputs) == 6
+        before = np.array(viewer.crop_box.points)
+        viewer.show_raw.value = True
+        viewer._show_raw()
+        n_raw = len(viewer.raw_cloud.points)
+        assert viewer.raw_cloud.visible and n_raw > 3 * viewer.cloud.count  # table and floor too, not only the crop
+        inside = int(viewer.crop_md.content.split(", ")[1].split()[0])
+        viewer.set_crop(1, 2, 0.03)  # lower the top face to 3 cm: the cube's upper half is cut away
+        assert not np.allclose(np.array(viewer.crop_box.points), before)
+        assert np.isclose(np.array(viewer.crop_box.points)[..., 2].max(), 0.03)
+        assert int(viewer.crop_md.content.split(", ")[1].split()[0]) < inside
+        out = viewer.write_crop()
+        assert out.endswith("lift.crop1.zarr") and "wrote" in viewer.crop_md.content
+        new, old = open_dataset(out), open_dataset(recorded)
+        assert new.attrs["crop_box"][1][2] == 0.03 and old.attrs["crop_box"][1][2] != 0.03  # the original unchanged
+        pts = new.episode(0)["point_cloud"][0]
+        real = pts[np.abs(pts).sum(1) > 0]
+        assert len(real) > 10 and real[:, 2].max() <= 0.03 + 1e-6
+        np.testing.assert_array_equal(new.episode(0)["action"], old.episode(0)["action"])
+        assert viewer.write_crop().endswith("lift.crop2.zarr")  # never overwrites
+    finally:
+        viewer.stop()
+        server.stop()

@@ -33,9 +33,11 @@ from dp3_toolkit.collect.scene3d import (
     MujocoView,
     add_camera_frustum,
     add_crop_box,
+    crop_box_segments,
     depth_to_rgb,
     frame_workcell,
 )
+from dp3_toolkit.dataset.pointcloud import CropBox, backproject, processing_from_attrs
 from dp3_toolkit.dataset.store import Dataset
 
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
@@ -99,6 +101,11 @@ class DatasetViewer:
                                               cam["height"])
         z = (crop[0][2], crop[1][2]) if crop else None
         self.cloud = CloudView(server, "/cloud", point_size=0.006, z_range=z)
+        # Editing the crop needs the depth and the camera to back-project it: the uncropped cloud is drawn in grey.
+        self.can_edit_crop = bool(crop) and "depth" in dataset.keys and {"intrinsics", "extrinsics"} <= set(cam)
+        self.raw_cloud = server.scene.add_point_cloud("/raw_cloud", np.zeros((1, 3), np.float32), (150, 150, 150),
+                                                      point_size=0.004, visible=False) if self.can_edit_crop else None
+        self.crop = [list(map(float, crop[0])), list(map(float, crop[1]))] if crop else None
         self.poser: RobotPoser | None = None
         self.robot_view: MujocoView | None = None
         robot = self.attrs.get("robot")
@@ -149,6 +156,19 @@ class DatasetViewer:
             self.show_robot.on_update(lambda _e: self._set_visibility())
             self.show_crop = gui.add_checkbox("Crop box", initial_value=True, disabled=self.crop_box is None)
             self.show_crop.on_update(lambda _e: self._set_visibility())
+        if self.can_edit_crop:
+            with gui.add_folder("Crop box (edit)", expand_by_default=False):
+                self.crop_inputs = []
+                for b, bound in enumerate(("low", "high")):
+                    for a, axis in enumerate("xyz"):
+                        h_in = gui.add_number(f"{bound} {axis} (m)", initial_value=self.crop[b][a], step=0.005)
+                        h_in.on_update(lambda _e, b=b, a=a, h_in=h_in: self.set_crop(b, a, float(h_in.value)))
+                        self.crop_inputs.append(h_in)
+                self.show_raw = gui.add_checkbox("Uncropped depth (grey)", initial_value=False)
+                self.show_raw.on_update(lambda _e: self._show_raw())
+                self.write_button = gui.add_button("Write a copy with this crop")
+                self.write_button.on_click(lambda _e: self.write_crop())
+                self.crop_md = gui.add_markdown("")
         h, w = self._image_shape("depth")
         self.depth_img = gui.add_image(np.zeros((h, w, 3), np.uint8), label="depth", format="png") \
             if "depth" in self.ds.keys else None
@@ -200,6 +220,60 @@ class DatasetViewer:
         if self.crop_box is not None:
             self.crop_box.visible = bool(self.show_crop.value)
 
+    # ---- crop box --------------------------------------------------------------------------------------------
+    def set_crop(self, bound: int, axis: int, value: float) -> None:
+        """Move one face of the crop box (``bound`` 0 = low, 1 = high; ``axis`` 0–2) and redraw it."""
+        self.crop[bound][axis] = value
+        if self.crop_box is not None:
+            self.crop_box.points = crop_box_segments(*self.crop)
+        self._show_raw()
+
+    def _raw_points(self, t: int) -> np.ndarray:
+        cam = self.attrs["camera"]
+        pts, valid = backproject(self.frames["depth"][t], np.asarray(cam["intrinsics"]), np.asarray(cam["extrinsics"]))
+        pts = pts[valid]
+        return pts[:: max(1, len(pts) // 30000)]  # at most ~30k points in the browser
+
+    def _show_raw(self) -> None:
+        if self.raw_cloud is None:
+            return
+        on = bool(self.show_raw.value)
+        self.raw_cloud.visible = on
+        if on and self.frame_index >= 0:
+            pts = self._raw_points(self.frame_index)
+            lo, hi = np.asarray(self.crop[0]), np.asarray(self.crop[1])
+            inside = int(((pts >= lo) & (pts <= hi)).all(axis=1).sum())
+            self.raw_cloud.points = np.ascontiguousarray(pts, np.float32)
+            self.raw_cloud.colors = np.full((len(pts), 3), 150, np.uint8)
+            self.crop_md.content = f"{len(pts)} depth points shown, {inside} inside the box"
+
+    def write_crop(self) -> str:
+        """Re-process every cloud with the edited crop into a new dataset beside this one (this one is unchanged);
+        returns its path."""
+        from dp3_toolkit.dataset.errors import DatasetError
+        from dp3_toolkit.dataset.tools import reprocess
+
+        src = str(self.ds.path).rstrip("/")
+        stem = src[:-5] if src.endswith(".zarr") else src
+        k = 1
+        while True:
+            out = f"{stem}.crop{k}.zarr"
+            if not __import__("os").path.exists(out):
+                break
+            k += 1
+        old = processing_from_attrs(self.attrs)
+        try:
+            reprocess(src, out, crop=CropBox(tuple(self.crop[0]), tuple(self.crop[1])),
+                      use_rgb=bool(old and old.use_rgb), voxel_size=old.voxel_size if old else None,
+                      outlier_neighbors=old.outlier_neighbors if old else 0)
+        except (DatasetError, ValueError) as exc:
+            self.crop_md.content = f"not written: {exc}"
+            raise
+        lo, hi = self.crop
+        self.crop_md.content = (f"wrote `{out}` — crop {lo} … {hi}; open it with `dp3-view {out}` "
+                                f"(or `dp3-dataset reprocess {src} OUT --crop {' '.join(map(str, lo + hi))}`)")
+        return out
+
     # ---- navigation --------------------------------------------------------------------------------------------
     def select_episode(self, i: int) -> None:
         with self._lock:
@@ -240,6 +314,8 @@ class DatasetViewer:
             with self.server.atomic():
                 if "point_cloud" in f:
                     self.cloud.update(f["point_cloud"])
+                if self.raw_cloud is not None and self.show_raw.value:
+                    self._show_raw()
                 if self.poser is not None and "joint_pos" in f:
                     d = self.poser.pose(f["joint_pos"])
                     self.robot_view.set_poses(d.xpos, d.xquat)
