@@ -79,7 +79,7 @@ def main() -> None:
                     t0 = time.perf_counter()
                     aligned = align_depth_to_color(f.depth, d_i, c_i, src._T_color_depth)
                     stage["align"].append(time.perf_counter() - t0)
-                    f.depth, f.intrinsics = aligned, c_i.K
+                    f.depth, f.intrinsics, f.rays = aligned, c_i.K, rays(c_i)
                     t0 = time.perf_counter()
                     frame_cloud(f, proc, T_world_color)
                     stage["cloud"].append(time.perf_counter() - t0)

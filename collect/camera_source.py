@@ -11,6 +11,7 @@ seconds and, when known, the camera-to-base extrinsics (OpenCV axes). Every sour
 
 from __future__ import annotations
 
+import functools
 import os
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -19,7 +20,7 @@ from typing import Any
 
 import numpy as np
 from dp3_toolkit.collect.errors import CameraSourceError
-from dp3_toolkit.dataset.pointcloud import PointCloudProcessor, backproject
+from dp3_toolkit.dataset.pointcloud import PointCloudProcessor, backproject, rigid_transform
 
 
 @dataclass
@@ -81,12 +82,58 @@ def frame_points(frame: CameraFrame, extrinsics: np.ndarray, use_rgb: bool = Fal
 def frame_cloud(frame: CameraFrame, processor: PointCloudProcessor, extrinsics: np.ndarray | None = None
                 ) -> np.ndarray:
     """The processed cloud of ``frame``: `frame_points` with ``extrinsics`` (else the frame's own), then the
-    processor's crop, filters and FPS."""
+    processor's crop, filters and FPS. With a crop box, pixels that cannot land in it are dropped first (a
+    float32 test against the box, 1 mm wide of it, on rays rotated once per camera pose), so only the survivors
+    are back-projected exactly — the same cloud, without transforming every pixel of a 640×480 frame."""
     T = extrinsics if extrinsics is not None else frame.extrinsics
     if T is None:
         raise CameraSourceError("this frame has no camera-to-base transform: pass a calibration (dp3-calibrate) or "
                                 "extrinsics")
-    return processor(*frame_points(frame, T, processor.config.use_rgb))
+    crop = processor.config.crop
+    if crop is None:
+        return processor(*frame_points(frame, T, processor.config.use_rgb))
+    h, w = frame.depth.shape
+    ray = frame.rays if frame.rays is not None else _pinhole_rays(np.asarray(frame.intrinsics, float), w, h)
+    A = _world_rays(ray, np.asarray(T, float))
+    z = frame.depth.reshape(-1).astype(np.float32, copy=False)
+    lo, hi = np.asarray(crop.low, np.float32) - 1e-3, np.asarray(crop.high, np.float32) + 1e-3
+    t = np.asarray(T, np.float32)[:3, 3]
+    keep = z > 0
+    for k in range(3):
+        c = A[k] * z + t[k]
+        keep &= (c >= lo[k]) & (c <= hi[k])
+    idx = np.flatnonzero(keep)
+    cam = ray.reshape(-1, 3)[idx] * z[idx, None].astype(np.float64)
+    points = rigid_transform(cam, np.asarray(T, np.float64)).astype(np.float32)
+    colors = None if frame.color is None or not processor.config.use_rgb else frame.color.reshape(-1, 3)[idx]
+    return processor(points, colors)
+
+
+@functools.lru_cache(maxsize=4)
+def _pinhole_rays_cached(K: bytes, w: int, h: int) -> np.ndarray:
+    k = np.frombuffer(K).reshape(3, 3)
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    return np.stack([(uu - k[0, 2]) / k[0, 0], (vv - k[1, 2]) / k[1, 1], np.ones_like(uu)], -1)
+
+
+def _pinhole_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
+    return _pinhole_rays_cached(np.ascontiguousarray(K, np.float64).tobytes(), w, h)
+
+
+_WORLD_RAYS: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _world_rays(ray: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(3, H·W) float32: each pixel's ray direction rotated into the base frame (cached per rays and rotation)."""
+    key = (id(ray), T[:3, :3].tobytes())
+    hit = _WORLD_RAYS.get(key)
+    if hit is None or hit[0] is not ray:
+        r = ray.reshape(-1, 3)
+        if len(_WORLD_RAYS) > 8:
+            _WORLD_RAYS.clear()
+        hit = (ray, np.ascontiguousarray((r @ T[:3, :3].T).T, np.float32))
+        _WORLD_RAYS[key] = hit
+    return hit[1]
 
 
 class MujocoCameraSource(CameraSource):

@@ -7,9 +7,10 @@ when colour is recorded and ``align_to_color`` is on — depth re-projected onto
 carries the **colour** stream's intrinsics (the official DP3 real-robot code unprojects colour-aligned depth with
 the depth stream's intrinsics, which shifts the cloud by the lens difference). The alignment is the SDK's
 geometry done in numpy: deproject each depth pixel with the depth intrinsics, move it by the depth→colour
-extrinsics, project its footprint with the colour intrinsics (the SDK's distortion models, checked against
-``rs2_project_point_to_pixel``), keep the nearest surface; the aligned value is the z of the point in the colour
-camera, so back-projection with the colour intrinsics returns the same 3-D points.
+extrinsics, project it with the colour intrinsics (the SDK's distortion models, checked against
+``rs2_project_point_to_pixel``), fill its footprint and keep the nearest surface; the aligned value is the z of the
+point in the colour camera (the SDK keeps the depth camera's z), so back-projection with the colour intrinsics
+returns the same 3-D points.
 
 Playback follows the order that delivers every frame (pause, start every sensor with a copying callback, seek to 0,
 resume, wait for the end), de-duplicates by frame number and pairs each depth frame with the colour frame nearest
@@ -31,7 +32,6 @@ from typing import Any
 import numpy as np
 from dp3_toolkit.collect.camera_source import CameraFrame, CameraSource
 from dp3_toolkit.collect.errors import CameraSourceError
-from dp3_toolkit.dataset.pointcloud import rigid_transform
 
 FILTERS = ("decimation", "threshold", "spatial", "temporal", "hole_filling")
 _END = object()
@@ -149,34 +149,48 @@ def rays(intr: StreamIntrinsics) -> np.ndarray:
     return _rays_cached(intr)
 
 
+@functools.lru_cache(maxsize=8)
+def _flat_rays32(intr: StreamIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    r = rays(intr).astype(np.float32)
+    return r[..., 0].reshape(-1), r[..., 1].reshape(-1)
+
+
 def align_depth_to_color(depth: np.ndarray, depth_intr: StreamIntrinsics, color_intr: StreamIntrinsics,
                          T_color_depth: np.ndarray) -> np.ndarray:
     """Depth (metres, depth grid) re-projected onto the colour grid; each value is the z of the nearest surface in
-    the colour camera, 0 where no depth pixel lands."""
-    flat = depth.reshape(-1)
-    ok = np.flatnonzero(flat > 0)
-    z = flat[ok].astype(np.float32)[:, None]
+    the colour camera, 0 where no depth pixel lands.
+
+    Each depth pixel's centre is moved into the colour camera and projected; it fills the colour pixels whose
+    centres lie within its footprint — the depth pixel's size scaled by the two focal lengths and depths
+    (``f_c / f_d · z_d / z_c``; the SDK projects the pixel's corners instead, the same footprint up to the
+    lens distortion and the cameras' small relative rotation) — and the nearest surface wins."""
+    z = depth.reshape(-1).astype(np.float32, copy=False)
+    rx, ry = _flat_rays32(depth_intr)
+    X, Y = rx * z, ry * z
     R = T_color_depth[:3, :3].astype(np.float32)
-    centre = rigid_transform(rays(depth_intr).reshape(-1, 3)[ok].astype(np.float32) * z, T_color_depth.astype(np.float32))
-    # A depth pixel covers [u−½, u+½]×[v−½, v+½]: project both corners, fill the colour pixels between them.
-    half = R @ np.array([0.5 / depth_intr.fx, 0.5 / depth_intr.fy, 0.0], np.float32)
-    lo = project(centre - half * z, color_intr)
-    hi = project(centre + half * z, color_intr)
-    zc = centre[:, 2]
+    t = T_color_depth[:3, 3].astype(np.float32)
+    Zc = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * z + t[2]
+    with np.errstate(divide="ignore", invalid="ignore"):  # pixels without depth: dropped below
+        xc = (R[0, 0] * X + R[0, 1] * Y + R[0, 2] * z + t[0]) / Zc
+        yc = (R[1, 0] * X + R[1, 1] * Y + R[1, 2] * z + t[1]) / Zc
+        xc, yc = _distort(xc, yc, color_intr)
+        scale = z / Zc
+    u, v = xc * color_intr.fx + color_intr.ppx, yc * color_intr.fy + color_intr.ppy
+    su, sv = (0.5 * color_intr.fx / depth_intr.fx) * scale, (0.5 * color_intr.fy / depth_intr.fy) * scale
     w, h = color_intr.width, color_intr.height
+    ok = (z > 0) & (Zc > 0) & (u + su > -0.5) & (u - su < w - 0.5) & (v + sv > -0.5) & (v - sv < h - 0.5)
+    u, v, su, sv, Zc = u[ok], v[ok], su[ok], sv[ok], Zc[ok]
     # Colour pixels whose centres fall inside the footprint; a footprint narrower than a pixel claims the nearest.
-    u0 = np.floor(np.minimum(lo[:, 0], hi[:, 0]) + 0.5).astype(np.int32)
-    u1 = np.maximum(np.floor(np.maximum(lo[:, 0], hi[:, 0]) + 0.5).astype(np.int32), u0 + 1)
-    v0 = np.floor(np.minimum(lo[:, 1], hi[:, 1]) + 0.5).astype(np.int32)
-    v1 = np.maximum(np.floor(np.maximum(lo[:, 1], hi[:, 1]) + 0.5).astype(np.int32), v0 + 1)
-    keep = (u1 > 0) & (u0 < w) & (v1 > 0) & (v0 < h) & (zc > 0)
-    u0, u1, v0, v1, zc = u0[keep], u1[keep], v0[keep], v1[keep], zc[keep]
+    u0 = np.floor(u - su + 0.5).astype(np.int32)
+    u1 = np.maximum(np.floor(u + su + 0.5).astype(np.int32), u0 + 1)
+    v0 = np.floor(v - sv + 0.5).astype(np.int32)
+    v1 = np.maximum(np.floor(v + sv + 0.5).astype(np.int32), v0 + 1)
     out = np.full(h * w, np.inf, np.float32)
     for j in range(int((v1 - v0).max(initial=1))):
         for i in range(int((u1 - u0).max(initial=1))):
-            u, v = u0 + i, v0 + j
-            m = (u < u1) & (v < v1) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            np.minimum.at(out, v[m] * w + u[m], zc[m])
+            uu, vv = u0 + i, v0 + j
+            m = (uu < u1) & (vv < v1) & (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+            np.minimum.at(out, vv[m] * w + uu[m], Zc[m])
     out[np.isinf(out)] = 0.0
     return out.reshape(h, w)
 
