@@ -3,6 +3,7 @@
 # .venv, PyTorch 2.13.0 (CPU) first, the locked Python packages, then the project in editable mode.
 # --test also installs Chromium for the browser tests, downloads PyPI's `dataset` into .wheelhouse for the packaging
 # test, a zarr 2.12 environment (.venv-zarr2) for the interop test,
+# a pyrealsense2 2.57 environment (.venv-rs257) that writes an old-format .bag for the playback test,
 # and a MediaPipe environment (.venv-hand: the 'hand' extra, whose protobuf<5 cannot share .venv with onnx) for the
 # hand-tracking test on a real video.
 set -euo pipefail
@@ -38,6 +39,11 @@ if [[ "${1:-}" == "--test" ]]; then
   # PyPI's `dataset` (whose import name our dataset/ folder must not shadow) for tests/test_packaging.py, which
   # installs it with our wheel into a fresh virtual environment without reaching the network.
   "${pip[@]}" download --no-deps -d .wheelhouse -r .ci/requirements-wheel.lock
+fi
+if [[ "${1:-}" == "--test" && ! -f .venv-rs257/.complete ]]; then
+  # pyrealsense2 2.57.7, the last SDK that writes ROS1 .bag recordings, to prove that ours plays them back.
+  "$py" -m venv .venv-rs257
+  .venv-rs257/bin/python -m pip --disable-pip-version-check -q install -r .ci/requirements-rs257.lock && touch .venv-rs257/.complete
 fi
 if [[ "${1:-}" == "--test" && ! -f .venv-hand/.complete ]]; then
   "$py" -m venv .venv-hand

@@ -251,7 +251,7 @@ class RealSenseSource(CameraSource):
         try:
             self._dev = rs.context().load_device(str(path))
         except RuntimeError as exc:
-            raise CameraSourceError(f"{path} is not a RealSense recording pyrealsense2 {rs.__version__} can read "
+            raise CameraSourceError(f"{path} is not a RealSense recording pyrealsense2 {getattr(rs, '__version__', '')} can read "
                                     f"({exc}); .db3 needs pyrealsense2 ≥ 2.58, .bag one older") from None
         self._playback = self._dev.as_playback()
         self._playback.set_real_time(False)
@@ -341,7 +341,7 @@ class RealSenseSource(CameraSource):
                 color_profile.as_video_stream_profile().get_intrinsics()).to_record()
             info["T_color_depth"] = self._T_color_depth.tolist()
         info["settings"] = self.config.to_record()
-        info["sdk"] = rs.__version__
+        info["sdk"] = getattr(rs, "__version__", "unknown")
         self._has_color = color_profile is not None
         self.info = info
 

@@ -6,6 +6,8 @@ camera as a source (the same cloud the task observes), a ROS 2 MCAP recording as
 from __future__ import annotations
 
 import math
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pyrealsense2 as rs
@@ -184,3 +186,28 @@ def test_mcap_recording_as_a_source(tmp_path):
     assert src.info["width"] == 64 and frames[0].intrinsics.shape == (3, 3)
     with pytest.raises(CameraSourceError, match="none of the mapped topics"):
         McapCameraSource(bag, "/nope", "/nope_info")
+
+
+OLD_SDK = Path(__file__).resolve().parents[1] / ".venv-rs257" / "bin" / "python"
+
+
+def test_a_bag_written_by_an_older_sdk_plays_back(tmp_path):
+    """pyrealsense2 2.57.7 (in .venv-rs257, from `.ci/setup.sh --test`) writes the ROS1 .bag format; ours reads it."""
+    if not OLD_SDK.exists():
+        pytest.skip(".venv-rs257 (pyrealsense2 2.57.7) is not set up: run .ci/setup.sh --test")
+    d = StreamIntrinsics.from_rs(D_INTR)
+    raw = np.stack([np.round(plane_depth(d, i) / 0.001) for i in range(N)]).astype(np.uint16)
+    np.save(tmp_path / "raw.npy", raw)
+    script = (f"import sys, numpy as np; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+              "from realsense_helpers import intrinsics, write_recording; "
+              f"raw = np.load({str(tmp_path / 'raw.npy')!r}); "
+              f"write_recording({str(tmp_path / 'old.bag')!r}, raw, None, intrinsics({W}, {H}, 60.0, 60.0, 31.5, 23.5), "
+              "None, serial='222333444555')")
+    p = subprocess.run([str(OLD_SDK), "-c", script], capture_output=True, text=True, timeout=120, check=False)
+    assert p.returncode == 0, p.stderr
+    with RealSenseSource.open_recording(tmp_path / "old.bag") as src:
+        frames = list(src)
+    assert len(frames) == N and src.info["serial_number"] == "222333444555"
+    for i, f in enumerate(frames):
+        np.testing.assert_array_equal(f.depth, raw[i].astype(np.float32) * np.float32(src.info["depth_scale"]))
+    np.testing.assert_array_equal(frames[0].intrinsics, d.K)
