@@ -274,6 +274,18 @@ def merge(inputs: Sequence[str | os.PathLike], out: str | os.PathLike, *, progre
     return sum(ds.n_episodes for ds in sets)
 
 
+def moving_camera_pose(state: np.ndarray, home_rotation, T_flange_camera) -> np.ndarray:
+    """Camera-to-base of an eye-in-hand camera at one frame: the TCP pose in ``state`` (position, rotation vector
+    relative to ``home_rotation``) times the calibrated ``T_flange_camera``."""
+    import cv2
+
+    s = np.asarray(state, np.float64)
+    tcp = np.eye(4)
+    tcp[:3, :3] = cv2.Rodrigues(s[3:6])[0] @ np.asarray(home_rotation, np.float64)
+    tcp[:3, 3] = s[:3]
+    return tcp @ np.asarray(T_flange_camera, np.float64)
+
+
 def reprocess(
     path: str | os.PathLike,
     out: str | os.PathLike,
@@ -292,7 +304,8 @@ def reprocess(
     if Path(o).exists():
         raise DatasetError(f"{o} already exists; reprocess writes a new dataset, choose another output path")
     cam = ds.attrs.get("camera") or {}
-    if "depth" not in ds.keys or "intrinsics" not in cam or "extrinsics" not in cam:
+    moving = "T_flange_camera" in cam and "home_rotation" in ds.attrs and "state" in ds.keys  # eye-in-hand
+    if "depth" not in ds.keys or "intrinsics" not in cam or not ("extrinsics" in cam or moving):
         raise DatasetError(f"{p}: reprocessing needs data/depth and camera intrinsics/extrinsics in the metadata")
     if use_rgb and "img" not in ds.keys:
         raise DatasetError(f"{p}: --rgb needs data/img (record with RGB on)")
@@ -301,12 +314,14 @@ def reprocess(
     n = num_points or int(ds.attrs.get("num_points") or ds.data["point_cloud"].shape[1])
     proc = PointCloudProcessor(PointCloudConfig(num_points=n, crop=crop, use_rgb=use_rgb, voxel_size=voxel_size,
                                                 outlier_neighbors=outlier_neighbors))
-    k, ext = np.asarray(cam["intrinsics"]), np.asarray(cam["extrinsics"])
+    k = np.asarray(cam["intrinsics"])
+    ext = None if moving else np.asarray(cam["extrinsics"])
 
     def transform(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         clouds = []
         for t, depth in enumerate(frames["depth"]):
-            pts, valid = backproject(depth, k, ext)
+            pts, valid = backproject(depth, k, ext if ext is not None else moving_camera_pose(
+                frames["state"][t], ds.attrs["home_rotation"], cam["T_flange_camera"]))
             colors = frames["img"][t].reshape(-1, 3)[valid] if use_rgb else None
             clouds.append(proc(pts[valid], colors))
         return {**frames, "point_cloud": np.stack(clouds)}

@@ -101,3 +101,52 @@ def test_real_camera_refusals_leave_no_dataset(tmp_path):
             StreamIntrinsics.from_rs(COLOR).K))
     assert p.returncode == 1 and "the recording ended after 12 frames" in p.stderr
     assert not out.exists() or open_dataset(out).n_episodes == 0
+
+
+def test_eye_in_hand_camera_moves_with_the_tcp_in_the_dataset_and_the_viewer(tmp_path):
+    """An eye-in-hand calibration: each frame's cloud is placed by that frame's TCP pose; the viewer's frustum
+    follows the TCP and its crop edit re-processes with the moving camera."""
+    import socket
+
+    from dp3_toolkit.dataset.tools import moving_camera_pose
+    from dp3_toolkit.viewer.cli import serve
+
+    rec = make_recording(tmp_path, 130)
+    T_fc = np.eye(4)
+    T_fc[:3, 3] = [0.0, 0.05, -0.04]  # 5 cm beside the TCP, 4 cm up, looking along the tool axis (down)
+    cal = Calibration("eye_in_hand", T_fc, StreamIntrinsics.from_rs(COLOR).K, np.zeros(5), W, H, CharucoBoard(),
+                      {"reprojection_px": 0.1, "hand_eye_px": 0.2, "hand_eye_mm": 0.3, "hand_eye_deg": 0.05}, 11)
+    out = tmp_path / "wrist.zarr"
+    p = run("--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1", "--num-points", "128",
+            "--camera", f"realsense-file:{rec}", "--calibration", cal.save(tmp_path / "wrist.json"), "--out", out,
+            "--no-mcap")
+    assert p.returncode == 0, p.stderr
+    ds = open_dataset(out)
+    cam = ds.attrs["camera"]
+    assert "extrinsics" not in cam and np.allclose(cam["T_flange_camera"], T_fc)
+    ep = ds.episode(0)
+    n = len(ep["action"])
+    poses = [moving_camera_pose(ep["state"][i], ds.attrs["home_rotation"], T_fc) for i in range(n)]
+    assert np.linalg.norm(poses[0][:3, 3] - poses[-1][:3, 3]) > 0.1  # the camera travelled with the hand
+    proc = PointCloudProcessor(processing_from_attrs(ds.attrs))
+    with RealSenseSource.open_recording(rec) as src:
+        for i in (0, n // 2, n - 1):
+            while (frame := src.read()).index < i:
+                pass
+            expected = frame_cloud(frame, proc, poses[i])
+            np.testing.assert_allclose(ep["point_cloud"][i], expected, atol=1e-5)
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server, viewer, _ = serve(str(out), port=port)
+    try:
+        assert viewer.flange_camera is not None and viewer.can_edit_crop
+        for i in (0, n - 1):
+            viewer.show_frame(i)
+            np.testing.assert_allclose(viewer.frustum.position, poses[i][:3, 3], atol=1e-5)
+        copy = open_dataset(viewer.write_crop())
+        np.testing.assert_allclose(copy.episode(0)["point_cloud"], ep["point_cloud"], atol=1e-5)
+    finally:
+        viewer.stop()
+        server.stop()

@@ -36,9 +36,11 @@ from dp3_toolkit.collect.scene3d import (
     crop_box_segments,
     depth_to_rgb,
     frame_workcell,
+    matrix_to_wxyz,
 )
 from dp3_toolkit.dataset.pointcloud import CropBox, backproject, processing_from_attrs
 from dp3_toolkit.dataset.store import Dataset
+from dp3_toolkit.dataset.tools import moving_camera_pose
 
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 _COLORS = ["#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#46f0f0", "#f032e6", "#bcf60c",
@@ -96,13 +98,17 @@ class DatasetViewer:
         self.crop_box = add_crop_box(server, crop[0], crop[1]) if crop else None
         cam = self.attrs.get("camera") or {}
         self.frustum = None
-        if "intrinsics" in cam and "extrinsics" in cam:
-            self.frustum = add_camera_frustum(server, cam["intrinsics"], cam["extrinsics"], cam["width"],
-                                              cam["height"])
+        # An eye-in-hand camera (calibrated as T_flange_camera) moves with the TCP: its pose is set per frame.
+        self.flange_camera = (np.asarray(cam["T_flange_camera"], float) if "T_flange_camera" in cam
+                              and "home_rotation" in self.attrs and "state" in dataset.keys else None)
+        if "intrinsics" in cam and ("extrinsics" in cam or self.flange_camera is not None):
+            self.frustum = add_camera_frustum(server, cam["intrinsics"], cam.get("extrinsics", np.eye(4)),
+                                              cam["width"], cam["height"])
         z = (crop[0][2], crop[1][2]) if crop else None
         self.cloud = CloudView(server, "/cloud", point_size=0.006, z_range=z)
         # Editing the crop needs the depth and the camera to back-project it: the uncropped cloud is drawn in grey.
-        self.can_edit_crop = bool(crop) and "depth" in dataset.keys and {"intrinsics", "extrinsics"} <= set(cam)
+        self.can_edit_crop = bool(crop) and "depth" in dataset.keys and "intrinsics" in cam and (
+            "extrinsics" in cam or self.flange_camera is not None)
         self.raw_cloud = server.scene.add_point_cloud("/raw_cloud", np.zeros((1, 3), np.float32), (150, 150, 150),
                                                       point_size=0.004, visible=False) if self.can_edit_crop else None
         self.crop = [list(map(float, crop[0])), list(map(float, crop[1]))] if crop else None
@@ -228,9 +234,15 @@ class DatasetViewer:
             self.crop_box.points = crop_box_segments(*self.crop)
         self._show_raw()
 
+    def camera_pose(self, t: int) -> np.ndarray:
+        """Camera-to-base at frame ``t``: fixed, or the TCP pose from the state times T_flange_camera."""
+        if self.flange_camera is None:
+            return np.asarray(self.attrs["camera"]["extrinsics"], float)
+        return moving_camera_pose(self.frames["state"][t], self.attrs["home_rotation"], self.flange_camera)
+
     def _raw_points(self, t: int) -> np.ndarray:
         cam = self.attrs["camera"]
-        pts, valid = backproject(self.frames["depth"][t], np.asarray(cam["intrinsics"]), np.asarray(cam["extrinsics"]))
+        pts, valid = backproject(self.frames["depth"][t], np.asarray(cam["intrinsics"]), self.camera_pose(t))
         pts = pts[valid]
         return pts[:: max(1, len(pts) // 30000)]  # at most ~30k points in the browser
 
@@ -316,6 +328,10 @@ class DatasetViewer:
                     self.cloud.update(f["point_cloud"])
                 if self.raw_cloud is not None and self.show_raw.value:
                     self._show_raw()
+                if self.flange_camera is not None and self.frustum is not None:
+                    T = self.camera_pose(t)
+                    self.frustum.position = tuple(T[:3, 3])
+                    self.frustum.wxyz = matrix_to_wxyz(T[:3, :3])
                 if self.poser is not None and "joint_pos" in f:
                     d = self.poser.pose(f["joint_pos"])
                     self.robot_view.set_poses(d.xpos, d.xquat)
