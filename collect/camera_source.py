@@ -157,6 +157,11 @@ class MujocoCameraSource(CameraSource):
         return frame
 
 
+#: The RealSense ROS 2 wrapper's colour-aligned depth and its camera info.
+MCAP_DEFAULT_TOPICS = ("/camera/camera/aligned_depth_to_color/image_raw",
+                       "/camera/camera/aligned_depth_to_color/camera_info")
+
+
 class McapCameraSource(CameraSource):
     """Depth (and optional colour) from a ROS 2 MCAP recording: ``sensor_msgs/Image`` depth (16UC1 mm or 32FC1 m)
     with its ``sensor_msgs/CameraInfo`` — the decoding `dp3-dataset import` uses."""
@@ -206,9 +211,17 @@ class McapCameraSource(CameraSource):
 
 def open_camera(spec: str, extrinsics: np.ndarray | None = None, filters: tuple[str, ...] = (),
                 align_to_color: bool = True) -> CameraSource:
-    """A source from a ``--camera`` value: ``realsense`` (the first connected camera), ``realsense:SERIAL``, or
-    ``realsense-file:PATH`` (a recording played back)."""
+    """A source from a ``--camera`` value: ``realsense`` (the first connected camera), ``realsense:SERIAL``,
+    ``realsense-file:PATH`` (a recording played back), or ``mcap:PATH[,DEPTH_TOPIC,INFO_TOPIC[,COLOR_TOPIC]]`` (a
+    ROS 2 recording; the topics default to the RealSense ROS 2 wrapper's aligned-depth ones)."""
     kind, _, arg = spec.partition(":")
+    if kind == "mcap":
+        path, *topics = arg.split(",")
+        if not path or len(topics) not in (0, 2, 3):
+            raise CameraSourceError(f"--camera {spec!r}: write mcap:PATH or mcap:PATH,DEPTH_TOPIC,INFO_TOPIC[,COLOR_TOPIC]")
+        if not topics:
+            topics = list(MCAP_DEFAULT_TOPICS)
+        return McapCameraSource(path, topics[0], topics[1], topics[2] if len(topics) > 2 else None, extrinsics)
     if kind in ("realsense", "realsense-file"):
         from dp3_toolkit.collect.realsense import RealSenseConfig, RealSenseSource
 
@@ -218,4 +231,5 @@ def open_camera(spec: str, extrinsics: np.ndarray | None = None, filters: tuple[
                 raise CameraSourceError("--camera realsense-file:PATH needs the recording's path")
             return RealSenseSource.open_recording(arg, config, extrinsics=extrinsics)
         return RealSenseSource.open_device(arg or None, config, extrinsics=extrinsics)
-    raise CameraSourceError(f"unknown camera {spec!r}: use sim, realsense, realsense:SERIAL or realsense-file:PATH")
+    raise CameraSourceError(f"unknown camera {spec!r}: use sim, realsense, realsense:SERIAL, realsense-file:PATH or "
+                            f"mcap:PATH")

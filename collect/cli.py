@@ -59,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-mcap", action="store_true", help="do not write the raw MCAP session log")
     ap.add_argument("--camera", default="sim",
                     help="depth camera: sim (default, the task's simulated camera), realsense (the first connected "
-                         "RealSense), realsense:SERIAL, or realsense-file:PATH (a RealSense recording played back); "
-                         "a real camera needs --calibration")
+                         "RealSense), realsense:SERIAL, realsense-file:PATH (a RealSense recording played back), or "
+                         "mcap:PATH[,DEPTH_TOPIC,INFO_TOPIC] (a ROS 2 recording); a real camera needs --calibration")
     ap.add_argument("--calibration", metavar="FILE", help="dp3-calibrate file placing a real camera in the base frame")
     ap.add_argument("--camera-filters", default="", metavar="LIST",
                     help="real camera: comma-separated RealSense post-processing filters applied to depth, in order "

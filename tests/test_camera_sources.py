@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pyrealsense2 as rs
 import pytest
-from dp3_toolkit.collect.camera_source import CameraFrame, McapCameraSource, MujocoCameraSource, frame_cloud
+from dp3_toolkit.collect.camera_source import (
+    CameraFrame, McapCameraSource, MujocoCameraSource, frame_cloud, open_camera)
 from dp3_toolkit.collect.errors import CameraSourceError
 from dp3_toolkit.collect.realsense import (
     RealSenseConfig,
@@ -186,6 +187,12 @@ def test_mcap_recording_as_a_source(tmp_path):
     assert src.info["width"] == 64 and frames[0].intrinsics.shape == (3, 3)
     with pytest.raises(CameraSourceError, match="none of the mapped topics"):
         McapCameraSource(bag, "/nope", "/nope_info")
+    same = open_camera(f"mcap:{bag},/camera/depth/image_raw,/camera/depth/camera_info", extrinsics=ext).read()
+    np.testing.assert_array_equal(same.depth, frames[0].depth)
+    with pytest.raises(CameraSourceError, match="aligned_depth_to_color"):
+        open_camera(f"mcap:{bag}")  # the RealSense wrapper's default topics are not in this bag
+    with pytest.raises(CameraSourceError, match="unknown camera 'kinect'"):
+        open_camera("kinect")
 
 
 OLD_SDK = Path(__file__).resolve().parents[1] / ".venv-rs257" / "bin" / "python"
