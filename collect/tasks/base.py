@@ -263,8 +263,20 @@ class Task(ABC):
         if not np.isfinite(action).all():
             raise WorkcellError("action contains NaN or inf")
         pos, rot, tool = self._targets(action)
-        q_target = self.ik.solve(pos, rot)
-        tool = np.clip(tool, self.tool_low, self.tool_high)
+        self.drive(self.ik.solve(pos, rot), tool)
+        self.steps += 1
+        self.after_step()
+        success = self.is_success()
+        terminated = bool(success and self.config.terminate_on_success)
+        truncated = bool(self.steps >= self.max_steps and not terminated)
+        return self.observe(), float(success), terminated, truncated, self._info(success)
+
+    def drive(self, q_target: np.ndarray, tool: np.ndarray) -> None:
+        """One control period of physics toward arm joint targets ``q_target`` and tool targets ``tool`` (clipped
+        to the tool's range): the targets ramp from the previous ones over the first 60 % of the period, then
+        hold. `step` is IK plus this; `SimRobot` drives the workcell with it."""
+        tool = np.clip(np.asarray(tool, dtype=float), self.tool_low, self.tool_high)
+        q_target = np.asarray(q_target, dtype=float)
         q_prev, tool_prev = self._q_cmd, self._tool_cmd
         n = self.n_substeps
         ramp = max(1, int(0.6 * n))  # reach the new targets within the period, then let the arm settle
@@ -276,12 +288,6 @@ class Task(ABC):
         if n > ramp:  # targets reached: hold them for the rest of the period in one call
             mujoco.mj_step(self.model, self.data, nstep=n - ramp)
         self._q_cmd, self._tool_cmd = q_target, tool
-        self.steps += 1
-        self.after_step()
-        success = self.is_success()
-        terminated = bool(success and self.config.terminate_on_success)
-        truncated = bool(self.steps >= self.max_steps and not terminated)
-        return self.observe(), float(success), terminated, truncated, self._info(success)
 
     def after_step(self) -> None:
         """Hook for subclasses that track state across steps (e.g. whether an object was ever lifted)."""

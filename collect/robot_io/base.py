@@ -1,0 +1,88 @@
+"""`RobotInterface`: what every robot offers the teleop and deployment loops, in SI units and the base frame."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+from dp3_toolkit.collect.errors import WorkcellError
+
+
+class RobotIOError(WorkcellError, RuntimeError):
+    """A robot that cannot be reached, refuses a command, or reports an error."""
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """One reading: ``timestamp`` (s, monotonic), joints (rad), TCP position (m) and rotation (3×3) in the base
+    frame, tool state (gripper opening in m, or hand joints in rad)."""
+
+    timestamp: float
+    joint_pos: np.ndarray
+    tcp_position: np.ndarray
+    tcp_rotation: np.ndarray
+    tool: np.ndarray
+
+    @property
+    def tcp_matrix(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.tcp_rotation, self.tcp_position
+        return T
+
+
+class RobotInterface(ABC):
+    """A robot arm with a tool. Commands are targets the robot moves toward; the latest one wins."""
+
+    name: str = "robot"
+    tool_kind: str = "gripper"  # or "hand"
+
+    @abstractmethod
+    def state(self) -> RobotState:
+        """The current reading."""
+
+    @abstractmethod
+    def command_tcp(self, position: np.ndarray, rotation: np.ndarray) -> None:
+        """Move the TCP toward ``position`` (m) with ``rotation`` (3×3), base frame."""
+
+    @abstractmethod
+    def command_joints(self, q: np.ndarray) -> None:
+        """Move the arm joints toward ``q`` (rad)."""
+
+    @abstractmethod
+    def command_tool(self, tool: np.ndarray) -> None:
+        """Gripper opening (m) or hand joint targets (rad)."""
+
+    @abstractmethod
+    def stop(self) -> None:
+        """Stop moving now and hold the current pose."""
+
+    def close(self) -> None:
+        """Release the connection."""
+
+    def __enter__(self) -> RobotInterface:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_robot(spec: str, **kwargs) -> RobotInterface:
+    """A robot from a ``--robot`` value: ``sim`` / ``sim:ROBOT`` (the MuJoCo workcell, ROBOT gripper or allegro),
+    ``franka:HOST``, ``xarm:IP``, ``ur:IP``."""
+    kind, _, arg = spec.partition(":")
+    if kind == "sim":
+        from dp3_toolkit.collect.robot_io.sim import SimRobot
+
+        return SimRobot(robot=arg or "gripper", **kwargs)
+    if kind in ("franka", "xarm", "ur"):
+        if not arg:
+            raise RobotIOError(f"--robot {kind}:ADDRESS needs the robot's address (e.g. {kind}:172.16.0.2)")
+        if kind == "franka":
+            from dp3_toolkit.collect.robot_io.franka import FrankaRobot as cls
+        elif kind == "xarm":
+            from dp3_toolkit.collect.robot_io.xarm import XArmRobot as cls
+        else:
+            from dp3_toolkit.collect.robot_io.ur import URRobot as cls
+        return cls(arg, **kwargs)
+    raise RobotIOError(f"unknown robot {spec!r}: use sim, sim:allegro, franka:HOST, xarm:IP or ur:IP")
