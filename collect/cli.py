@@ -50,9 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scripted: which scene seeds to record — 'cover' (default): the seeds (from a pool of 20 "
                          "per episode, starting at --seed) whose placements spread most evenly over the task's "
                          "randomization; 'sequential': consecutive seeds from --seed")
-    ap.add_argument("--scripted-until", choices=("done", "success"), default="success",
-                    help="scripted: end each demonstration when the expert has finished its motion ('done'), or "
-                         "at the instant the task's success detector fires ('success')")
+    ap.add_argument("--scripted-until", choices=("done", "success"), default="done",
+                    help="scripted: end each demonstration when the expert has finished its motion ('done', the "
+                         "default), or at the instant the task's success detector fires ('success'; a policy "
+                         "trained on those demonstrations learns to stop exactly at the detector's threshold)")
     ap.add_argument("--expert-noise", type=float, default=0.0, metavar="M",
                     help="scripted: execute the expert's actions with a smooth random TCP offset of M metres (std) "
                          "while recording its own actions (noise-injected demonstrations)")
@@ -125,6 +126,8 @@ def _run(args: argparse.Namespace) -> int:
     meta = dataset_metadata(task)
     if args.expert_noise:
         meta["expert_noise"] = args.expert_noise
+    if source == "scripted":
+        meta["scripted_until"] = args.scripted_until
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = DatasetWriter.open_or_create(out, meta)
     first_seed = args.seed

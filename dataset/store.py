@@ -488,7 +488,9 @@ def check_compatible(have: Mapping[str, Any], want: Mapping[str, Any], where: st
 
 def _normalise(v: Any) -> Any:
     if isinstance(v, Mapping):
-        return {k: _normalise(x) for k, x in v.items() if k != "extrinsics_note"}
+        # A real camera's device record and calibration summary (file path, options, date) describe the session;
+        # its name, size, intrinsics and extrinsics are what must match for clouds to be comparable.
+        return {k: _normalise(x) for k, x in v.items() if k not in ("extrinsics_note", "source", "calibration")}
     if isinstance(v, (list, tuple)):
         return [_normalise(x) for x in v]
     if isinstance(v, float):

@@ -80,6 +80,13 @@ def test_collect_records_a_realsense_recording_beside_the_simulated_robot(tmp_pa
     crop = np.array(ds.attrs["crop_box"])
     real = ep["point_cloud"][0]
     assert (real >= crop[0] - 1e-6).all() and (real <= crop[1] + 1e-6).all()
+    assert cam["name"] == "realsense:123456789012"
+    # A second session (another recording of the same camera) appends to the same dataset.
+    second = make_recording(tmp_path / "b", 130) if (tmp_path / "b").mkdir() is None else None
+    p = run("--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1", "--num-points", "128",
+            "--camera", f"realsense-file:{second}", "--calibration", cal, "--out", out, "--no-mcap")
+    assert p.returncode == 0, p.stderr
+    assert open_dataset(out).n_episodes == 2
 
 
 def test_real_camera_refusals_leave_no_dataset(tmp_path):

@@ -402,7 +402,10 @@ class Task(ABC):
         if self.external is not None:
             first = self.external.peek() or self.external.read()
             cal = self.calibration
-            cam = {"name": self.config.camera_source, "source": self.external.info,
+            info = self.external.info
+            serial = info.get("serial_number") or info.get("serial")
+            cam = {"name": f"{info.get('kind', 'camera')}:{serial}" if serial else info.get("kind", "camera"),
+                   "source": {**info, "spec": self.config.camera_source},
                    "width": int(first.depth.shape[1]) if first is not None else cal.width,
                    "height": int(first.depth.shape[0]) if first is not None else cal.height,
                    "intrinsics": (first.intrinsics if first is not None else cal.intrinsics).tolist(),
