@@ -23,6 +23,9 @@ class RobotState:
     tcp_position: np.ndarray
     tcp_rotation: np.ndarray
     tool: np.ndarray
+    #: Every joint the robot reports (arm then tool, as a dataset's ``joint_pos``) and their velocities, if known.
+    joints: np.ndarray | None = None
+    joint_vel: np.ndarray | None = None
 
     @property
     def tcp_matrix(self) -> np.ndarray:

@@ -24,6 +24,26 @@ class SimRobot(RobotInterface):
     def __init__(self, robot: str = "gripper", task: str | None = None, seed: int = 0,
                  config: TaskConfig | None = None, realtime: bool = False) -> None:
         self.task = make_task(task or default_task(robot), robot, config or TaskConfig(render=False))
+        self._setup(seed, realtime)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode of the task (objects placed from ``seed``), the arm at home, holding."""
+        with self._lock:
+            self.task.reset(seed=seed)
+            self._q_target = self.task.arm_q()
+            self._tool_target = self.task.agent_pos()[6:].astype(float)
+            self.ticks = 0
+
+    # ---- the interface -----------------------------------------------------------------------------------------
+    @classmethod
+    def from_task(cls, task, seed: int = 0, realtime: bool = False) -> SimRobot:
+        """A robot on an existing task (e.g. one rebuilt from a checkpoint's dataset metadata)."""
+        self = cls.__new__(cls)
+        self.task = task
+        self._setup(seed, realtime)
+        return self
+
+    def _setup(self, seed: int, realtime: bool) -> None:
         self.name = f"sim:{self.task.robot.name}"
         self.tool_kind = self.task.robot.kind
         self.period = 1.0 / self.task.config.control_hz
@@ -36,20 +56,26 @@ class SimRobot(RobotInterface):
             self._thread = threading.Thread(target=self._loop, daemon=True)
             self._thread.start()
 
-    def reset(self, seed: int | None = None) -> None:
-        """Start a new episode of the task (objects placed from ``seed``), the arm at home, holding."""
-        with self._lock:
-            self.task.reset(seed=seed)
-            self._q_target = self.task.arm_q()
-            self._tool_target = self.task.agent_pos()[6:].astype(float)
-            self.ticks = 0
-
-    # ---- the interface -----------------------------------------------------------------------------------------
     def state(self) -> RobotState:
         with self._lock:
             pos, rot = self.task.tcp_pose()
-            return RobotState(float(self.task.data.time), self.task.arm_q(), pos, rot,
-                              self.task.agent_pos()[6:].astype(float))
+            d = self.task.data
+            return RobotState(float(d.time), self.task.arm_q(), pos, rot, self.task.agent_pos()[6:].astype(float),
+                              d.qpos[self.task._joint_qadr].astype(np.float32),
+                              d.qvel[self.task._joint_dadr].astype(np.float32))
+
+    def camera(self):
+        """The task camera as a `CameraSource` that renders under the robot's lock (safe beside `realtime`)."""
+        from dp3_toolkit.collect.camera_source import MujocoCameraSource
+
+        robot = self
+
+        class _Locked(MujocoCameraSource):
+            def _read(self):
+                with robot._lock:
+                    return super()._read()
+
+        return _Locked(self.task)
 
     def command_tcp(self, position: np.ndarray, rotation: np.ndarray) -> None:
         with self._lock:

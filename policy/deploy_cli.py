@@ -1,0 +1,180 @@
+"""`dp3-deploy CHECKPOINT --robot R --camera C`: run a trained policy on a robot at the dataset's control rate.
+
+    dp3-deploy runs/lift/latest.pt --robot sim --episodes 5 --record rollouts.zarr
+    dp3-deploy runs/real/latest.pt --robot franka:172.16.0.2 --camera realsense --calibration calib.json
+
+``--robot sim`` is the MuJoCo workcell of the checkpoint's task, stepped with the loop (``--realtime``: ticking on
+the wall clock in its own thread, as hardware does); its camera is the task camera unless ``--camera`` names a
+real one. Real robots go through the safety layer (workspace box, TCP speed, watchdog) and need a real camera with
+its calibration; after each rollout the operator types whether it succeeded. Each rollout can be recorded as an
+episode of a new dataset (observations, actions and the planned chunks) for `dp3-view` and fine-tuning; the
+per-stage latency, achieved rate and jitter are printed per rollout and stored in the dataset's metadata.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from dp3_toolkit.collect.errors import WorkcellError
+from dp3_toolkit.dataset.errors import DatasetError
+from dp3_toolkit.policy.errors import PolicyError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="dp3-deploy", description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--robot", default="sim", help="sim (the checkpoint's simulated task), franka:HOST, xarm:IP, ur:IP")
+    ap.add_argument("--camera", default="sim",
+                    help="sim (the task camera; only with --robot sim), realsense[:SERIAL], realsense-file:PATH")
+    ap.add_argument("--calibration", help="dp3-calibrate file for a real camera")
+    ap.add_argument("--episodes", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0, help="first scene seed (sim) and policy noise seed")
+    ap.add_argument("--max-steps", type=int, help="control steps per rollout (default: the task's limit, or 300)")
+    ap.add_argument("--realtime", action="store_true", help="sim: the robot ticks on the wall clock by itself")
+    ap.add_argument("--record", metavar="OUT.zarr", help="write every rollout as an episode of a new dataset")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--max-speed", type=float, default=0.25, help="real robots: TCP speed limit (m/s)")
+    ap.add_argument("--workspace", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                    help="real robots: the TCP box (m, base frame; default: the dataset's crop box)")
+    ap.add_argument("--json", help="also write the results (success, timing) as JSON")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _run(args)
+    except (PolicyError, DatasetError, WorkcellError, ValueError) as exc:
+        print(f"dp3-deploy: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("dp3-deploy: interrupted; the robot was stopped", file=sys.stderr)
+        return 130
+
+
+def _run(args: argparse.Namespace) -> int:
+    from dp3_toolkit.collect.robot_io import SafeRobot, SafetyLimits, SimRobot, open_robot
+    from dp3_toolkit.policy.deploy import Policy
+    from dp3_toolkit.policy.errors import DeploymentError
+    from dp3_toolkit.policy.evaluate import check_task, make_eval_task, wilson_interval
+    from dp3_toolkit.policy.robot_loop import RobotRunner
+
+    if args.episodes <= 0:
+        raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    if args.record and Path(args.record).exists():
+        raise DatasetError(f"{args.record} already exists; --record writes a new dataset, choose another path")
+    policy = Policy.load(args.checkpoint, device=args.device)
+    meta = policy.meta
+    sim = args.robot.split(":")[0] == "sim"
+    task = None
+    if sim:
+        task = make_eval_task(meta)
+        check_task(policy, task)
+        robot = SimRobot.from_task(task, seed=args.seed, realtime=args.realtime)
+        home = task.home_rotation
+    else:
+        if args.camera == "sim":
+            raise DeploymentError("a real robot needs a real camera: --camera realsense[:SERIAL] --calibration FILE")
+        home = meta.get("home_rotation")
+        if home is None:
+            raise DeploymentError("the checkpoint's dataset records no home_rotation (the reference of its TCP "
+                                  "rotation vectors); retrain on a dataset recorded by this dp3-toolkit")
+        crop = meta.get("crop_box")
+        box = (tuple(args.workspace[:3]), tuple(args.workspace[3:])) if args.workspace else (
+            (tuple(crop[0]), tuple(crop[1])) if crop else None)
+        if box is None:
+            raise DeploymentError("give the robot's allowed TCP box: --workspace XMIN YMIN ZMIN XMAX YMAX ZMAX")
+        hz = float(meta.get("control_hz") or 10.0)
+        robot = SafeRobot(open_robot(args.robot), SafetyLimits(workspace=box, max_tcp_speed=args.max_speed,
+                                                               period=1.0 / hz))
+        robot.start_watchdog()
+    camera, extrinsics = _camera(args, robot, policy, sim)
+    tick = robot.tick if sim and not args.realtime else None
+    runner = RobotRunner(policy, robot, camera, home, extrinsics=extrinsics, tick=tick)
+    max_steps = args.max_steps or (task.max_steps if task is not None else 300)
+    results, episodes = [], []
+    try:
+        for k in range(args.episodes):
+            seed = args.seed + k
+            if sim:
+                robot.reset(seed)
+            out = runner.run_episode(max_steps, done=task.is_success if task is not None else None,
+                                     record=bool(args.record), seed=seed)
+            success = out.success
+            if success is None:
+                robot.stop()
+                success = input(f"rollout {k}: did it succeed? [y/n] ").strip().lower().startswith("y")
+            t = out.timing.summary(runner.period)
+            results.append({"seed": seed, "success": bool(success), "steps": out.steps, **t})
+            episodes.append((seed, bool(success), out.frames))
+            print(f"rollout {k} (seed {seed}): {'success' if success else 'failure'} in {out.steps} steps; "
+                  f"sensor {t.get('sensor_ms_median', 0):.1f} ms, cloud {t.get('cloud_ms_median', 0):.1f} ms, "
+                  f"network {t.get('network_ms_median', 0):.1f} ms (p95 {t.get('network_ms_p95', 0):.1f}), command "
+                  f"{t.get('command_ms_median', 0):.1f} ms; {t.get('rate_hz', 0):.1f} Hz, jitter "
+                  f"{t.get('jitter_ms', 0):.1f} ms", flush=True)
+    finally:
+        robot.stop()
+        camera.close()
+        robot.close()
+    ok = sum(r["success"] for r in results)
+    lo, hi = wilson_interval(ok, len(results))
+    print(f"{ok}/{len(results)} successful = {100 * ok / len(results):.0f} % (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)")
+    if args.record:
+        _write_record(args, policy, task, episodes, results)
+        print(f"recorded {len(episodes)} rollouts in {args.record} (dp3-view {args.record})")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"checkpoint": args.checkpoint, "robot": args.robot,
+                                               "successes": ok, "episodes": len(results), "rollouts": results},
+                                              indent=2))
+    return 0
+
+
+def _camera(args, robot, policy, sim: bool):
+    """The camera source and how its frames are placed in the base frame; refuses what training did not see."""
+    from dp3_toolkit.collect.calibration import Calibration
+    from dp3_toolkit.collect.camera_source import open_camera
+    from dp3_toolkit.policy.errors import DeploymentError
+
+    if args.camera == "sim":
+        if not sim:
+            raise DeploymentError("--camera sim renders the simulated task; a real robot needs a real camera")
+        return robot.camera(), None
+    if not args.calibration:
+        raise DeploymentError(f"--camera {args.camera} needs --calibration FILE (dp3-calibrate): without it the "
+                              f"cloud is not in the robot's base frame")
+    cal = Calibration.load(args.calibration)
+    cam = open_camera(args.camera, cal.camera_to_base() if cal.setup == "eye_to_hand" else None)
+    first = cam.peek()
+    want = (policy.meta.get("camera") or {}).get("intrinsics")
+    if first is None:
+        raise DeploymentError(f"camera {args.camera} delivered no frame")
+    if want is not None and not np.allclose(first.intrinsics, np.asarray(want), rtol=0.01, atol=0.5):
+        cam.close()
+        raise DeploymentError(f"camera {args.camera}'s intrinsics {np.round(first.intrinsics, 1).tolist()} differ "
+                              f"from the training data's {np.round(np.asarray(want), 1).tolist()}: use the camera, "
+                              f"resolution and alignment the demonstrations were recorded with")
+    return cam, (lambda state, frame: cal.camera_to_base(state.tcp_matrix))
+
+
+def _write_record(args, policy, task, episodes, results) -> None:
+    from dp3_toolkit.collect.recording import dataset_metadata
+    from dp3_toolkit.dataset.store import DatasetWriter
+
+    base = dataset_metadata(task) if task is not None else {
+        k: policy.meta.get(k) for k in ("task", "robot", "control_hz", "camera", "crop_box", "action_mode",
+                                        "home_rotation", "joint_names")}
+    from dp3_toolkit.dataset.pointcloud import PROCESSING_KEY
+
+    base.setdefault(PROCESSING_KEY, policy.meta.get(PROCESSING_KEY))
+    base.setdefault("num_points", policy.config.num_points)
+    base.setdefault("point_channels", 3)
+    meta = {**base, "recorded_by": "dp3-deploy", "checkpoint": str(args.checkpoint), "robot_spec": args.robot,
+            "plan_names": policy.action_names, "plan_n_obs_steps": policy.config.n_obs_steps,
+            "deploy_timing": results, "state_names": policy.state_names, "action_names": policy.action_names}
+    writer = DatasetWriter.create(args.record, meta)
+    for seed, ok, frames in episodes:
+        writer.add_episode(frames, seed=seed, success=ok, source="policy-deploy")

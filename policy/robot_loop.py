@@ -1,0 +1,144 @@
+"""`RobotRunner`: a trained policy driving a robot from a camera — the deployment loop of `dp3-deploy`.
+
+Every control step: read the camera frame and the robot state, place the frame's points in the base frame (the
+calibration, or the simulator's camera pose), build ``agent_pos`` exactly as the dataset did (TCP position, TCP
+rotation vector relative to the dataset's home orientation, tool), `Policy.observe` it (the policy applies the
+dataset's recorded cloud processing), plan a new chunk when the current one is used up, and command the action's
+TCP pose and tool. Then time passes: a caller-stepped simulated robot is ticked one control period, any other robot
+is left to move while the loop sleeps until the next period. Each stage is timed (sensor, cloud, network,
+command), and so is the loop period, so achieved rate and jitter are measured, not assumed. With a caller-stepped
+`SimRobot` the loop produces exactly the actions `dp3-eval` does on the same scene (tests/test_deploy.py).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from dp3_toolkit.collect.camera_source import CameraSource, frame_points
+from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotState
+from dp3_toolkit.collect.rotations import matrix_to_rotvec, rotvec_to_matrix
+from dp3_toolkit.policy.deploy import Policy
+from dp3_toolkit.policy.errors import DeploymentError
+
+STAGES = ("sensor", "cloud", "network", "command")
+
+
+@dataclass
+class Timing:
+    """Seconds per control step for each stage, and the loop's period from one step's start to the next."""
+
+    stages: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})
+    periods: list[float] = field(default_factory=list)
+
+    def summary(self, target_period: float | None = None) -> dict[str, float]:
+        out = {f"{s}_ms_median": 1e3 * float(np.median(v)) for s, v in self.stages.items() if v}
+        out.update({f"{s}_ms_p95": 1e3 * float(np.percentile(v, 95)) for s, v in self.stages.items() if v})
+        if self.periods:
+            p = np.asarray(self.periods)
+            out["rate_hz"] = float(1.0 / p.mean())
+            out["jitter_ms"] = 1e3 * float(p.std())
+            if target_period:
+                out["late_steps"] = int((p > 1.5 * target_period).sum())
+        return out
+
+
+@dataclass
+class Outcome:
+    steps: int
+    success: bool | None
+    timing: Timing
+    frames: dict[str, np.ndarray] | None = None
+
+
+class RobotRunner:
+    """``extrinsics(state, frame)`` gives the camera-to-base transform of a frame (None: the frame's own)."""
+
+    def __init__(self, policy: Policy, robot: RobotInterface, camera: CameraSource,
+                 home_rotation: np.ndarray, extrinsics: Callable[[RobotState, object], np.ndarray] | None = None,
+                 tick: Callable[[], None] | None = None) -> None:
+        self.policy, self.robot, self.camera = policy, robot, camera
+        self.home = np.asarray(home_rotation, float)
+        self.extrinsics = extrinsics
+        self.tick = tick
+        hz = policy.meta.get("control_hz")
+        self.period = 1.0 / float(hz) if hz else 0.1
+        n_tool = len(policy.state_names) - 6
+        if n_tool < 0 or policy.state_names[:3] != ["ee_x", "ee_y", "ee_z"]:
+            raise DeploymentError(f"this checkpoint's state {policy.state_names} is not a TCP-pose layout (ee_x, ee_y, "
+                                  f"ee_z, rotation vector, tool); the robot loop drives TCP-pose policies only")
+        have = len(np.atleast_1d(robot.state().tool))
+        if have != n_tool:
+            raise DeploymentError(f"robot {robot.name} reports {have} tool value(s); this checkpoint was trained on "
+                                  f"{n_tool} ({', '.join(policy.state_names[6:])}): use a checkpoint trained on data "
+                                  f"from this robot and tool")
+
+    def agent_pos(self, s: RobotState) -> np.ndarray:
+        """The dataset's state layout from a robot reading (float32, as recorded)."""
+        rv = matrix_to_rotvec(s.tcp_rotation @ self.home.T)
+        return np.concatenate([s.tcp_position, rv, np.atleast_1d(s.tool)]).astype(np.float32)
+
+    def run_episode(self, max_steps: int, done: Callable[[], bool] | None = None, record: bool = False,
+                    seed: int | None = None) -> Outcome:
+        """One rollout: until ``done()`` says so or ``max_steps`` control steps."""
+        p = self.policy
+        p.reset()
+        if seed is not None:
+            p.seed(seed)
+        timing = Timing()
+        frames: dict[str, list] = {}
+        chunk: list[np.ndarray] = []
+        plan_index = 0
+        start = last = time.perf_counter()
+        for step in range(max_steps):
+            t0 = time.perf_counter()
+            if step:
+                timing.periods.append(t0 - last)
+            last = t0
+            frame = self.camera.read()
+            state = self.robot.state()
+            if frame is None:
+                raise DeploymentError("the camera stopped delivering frames")
+            t1 = time.perf_counter()
+            T = self.extrinsics(state, frame) if self.extrinsics is not None else frame.extrinsics
+            points, colors = frame_points(frame, T, p.processing is not None and p.processing.use_rgb)
+            obs = {"points": points, "colors": colors, "agent_pos": self.agent_pos(state)}
+            p.observe(obs)
+            t2 = time.perf_counter()
+            if chunk:
+                plan_index += 1
+            else:
+                chunk = list(p.plan())
+                plan_index = 0
+            action = chunk.pop(0)
+            t3 = time.perf_counter()
+            self.robot.command_tcp(action[:3], rotvec_to_matrix(action[3:6]) @ self.home)
+            self.robot.command_tool(action[6:])
+            t4 = time.perf_counter()
+            for name, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                timing.stages[name].append(dt)
+            if record:
+                row = {"state": obs["agent_pos"], "action": action.astype(np.float32),
+                       "point_cloud": p.history[-1]["point_cloud"], "depth": frame.depth,
+                       "joint_pos": state.joints if state.joints is not None else state.joint_pos.astype(np.float32),
+                       "joint_vel": (state.joint_vel if state.joint_vel is not None
+                                     else np.zeros_like(state.joint_pos, dtype=np.float32)),
+                       "timestamp": np.float64(t0 - start), "plan": p.last_plan.astype(np.float32),
+                       "plan_index": np.int32(plan_index)}
+                for k, v in row.items():
+                    frames.setdefault(k, []).append(np.asarray(v))
+            if self.tick is not None:
+                self.tick()
+            else:
+                delay = t0 + self.period - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            if done is not None and done():
+                return Outcome(step + 1, True, timing, _stack(frames) if record else None)
+        return Outcome(max_steps, False if done is not None else None, timing, _stack(frames) if record else None)
+
+
+def _stack(frames: dict[str, list]) -> dict[str, np.ndarray]:
+    return {k: np.stack(v) for k, v in frames.items()}

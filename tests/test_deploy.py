@@ -1,0 +1,102 @@
+"""dp3-deploy and the robot loop: on the caller-stepped simulated robot the loop plans exactly the actions dp3-eval
+does on the same scene (same clouds, same states, same chunks); the command records rollouts that dp3-view can
+browse and reports per-stage latency and rate; a robot whose tool does not match the checkpoint, a real robot
+without a real camera, a camera without calibration or with other intrinsics are refused."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dp3_toolkit.collect.calibration import Calibration, CharucoBoard
+from dp3_toolkit.collect.recording import EpisodeBuffer
+from dp3_toolkit.collect.robot_io import SimRobot
+from dp3_toolkit.collect.tasks import TaskConfig
+from dp3_toolkit.dataset.store import open_dataset
+from dp3_toolkit.policy.deploy import Policy
+from dp3_toolkit.policy.errors import DeploymentError
+from dp3_toolkit.policy.evaluate import make_eval_task, rollout
+from dp3_toolkit.policy.robot_loop import RobotRunner
+from dp3_toolkit.policy.train import TrainConfig, train
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    root = tmp_path_factory.mktemp("deploy_loop")
+    data = root / "lift.zarr"
+    r = subprocess.run([str(BIN / "dp3-collect"), "--source", "scripted", "--episodes", "2", "--out", str(data),
+                        "--no-mcap", "--num-points", "128"], capture_output=True, text=True, timeout=300, check=False)
+    assert r.returncode == 0, r.stderr
+    train(str(data), root / "run", cfg=TrainConfig(target_steps=3, batch_size=16, eval_episodes=0, device="cpu"),
+          progress=False)
+    return root / "run" / "latest.pt"
+
+
+def test_robot_loop_plans_what_dp3_eval_plans(checkpoint):
+    policy = Policy.load(checkpoint, device="cpu")
+    seed = 1004
+    task = make_eval_task(policy.meta)
+    buf = EpisodeBuffer()
+    ok, n = rollout(policy, task, seed, record=buf)
+    expected = buf.arrays()
+    robot = SimRobot.from_task(make_eval_task(policy.meta), seed=seed)
+    runner = RobotRunner(policy, robot, robot.camera(), robot.task.home_rotation, tick=robot.tick)
+    out = runner.run_episode(robot.task.max_steps, done=robot.task.is_success, record=True, seed=seed)
+    assert (out.steps, out.success) == (n, ok)
+    for key in ("action", "state", "point_cloud", "plan", "plan_index", "joint_pos"):
+        np.testing.assert_array_equal(out.frames[key], expected[key], err_msg=key)
+    assert set(out.timing.stages) == {"sensor", "cloud", "network", "command"}
+    assert len(out.timing.stages["network"]) == n and len(out.timing.periods) == n - 1
+    robot.close()
+    task.close()
+
+
+def test_dp3_deploy_records_rollouts_and_timing(checkpoint, tmp_path):
+    rec, js = tmp_path / "rollouts.zarr", tmp_path / "deploy.json"
+    p = subprocess.run([str(BIN / "dp3-deploy"), str(checkpoint), "--robot", "sim", "--episodes", "2", "--seed", "1000",
+                        "--max-steps", "12", "--record", str(rec), "--json", str(js), "--device", "cpu"],
+                       capture_output=True, text=True, timeout=300, check=False)
+    assert p.returncode == 0, p.stderr
+    assert "rollout 1 (seed 1001)" in p.stdout and "network" in p.stdout and "Hz" in p.stdout
+    ds = open_dataset(rec)
+    assert ds.n_episodes == 2 and [e.seed for e in ds.episodes()] == [1000, 1001]
+    assert {"plan", "plan_index", "point_cloud", "depth", "joint_pos"} <= set(ds.keys)
+    assert ds.attrs["recorded_by"] == "dp3-deploy" and len(ds.attrs["deploy_timing"]) == 2
+    r = json.loads(js.read_text())
+    assert r["episodes"] == 2 and all(x["steps"] == 12 and x["rate_hz"] > 0 for x in r["rollouts"])
+    # The recorded rollouts replay in their task: dp3-eval's rollouts and these share one layout.
+    assert ds.attrs["state_names"] == Policy.load(checkpoint, device="cpu").state_names
+
+
+def test_deploy_refusals(checkpoint, tmp_path):
+    policy = Policy.load(checkpoint, device="cpu")
+    hand = SimRobot("allegro", config=TaskConfig())
+    with pytest.raises(DeploymentError, match="reports 16 tool value"):
+        RobotRunner(policy, hand, hand.camera(), hand.task.home_rotation, tick=hand.tick)
+    hand.close()
+
+    def deploy(*args):
+        return subprocess.run([str(BIN / "dp3-deploy"), str(checkpoint), *map(str, args), "--device", "cpu"],
+                              capture_output=True, text=True, timeout=300, check=False)
+
+    p = deploy("--robot", "ur:127.0.0.1")
+    assert p.returncode == 1 and "a real robot needs a real camera" in p.stderr
+    p = deploy("--robot", "sim", "--camera", "realsense-file:/nowhere.db3")
+    assert p.returncode == 1 and "needs --calibration FILE" in p.stderr
+    # A camera whose intrinsics are not the training data's: the recording's 64×48 stream against the sim's 84×84.
+    from dp3_toolkit.collect.realsense import StreamIntrinsics
+    from test_collect_camera import COLOR, make_recording
+
+    rec = make_recording(tmp_path, 5)
+    cal = Calibration("eye_to_hand", np.eye(4), StreamIntrinsics.from_rs(COLOR).K, np.zeros(5), 64, 48,
+                      CharucoBoard(), {"hand_eye_mm": 0.1}, 10).save(tmp_path / "c.json")
+    p = deploy("--robot", "sim", "--camera", f"realsense-file:{rec}", "--calibration", cal)
+    assert p.returncode == 1 and "differ from the training data's" in p.stderr
+    p = deploy("--robot", "sim", "--record", tmp_path / "c.json")
+    assert p.returncode == 1 and "already exists" in p.stderr
