@@ -32,6 +32,7 @@ class Timing:
 
     stages: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})
     periods: list[float] = field(default_factory=list)
+    planned: list[bool] = field(default_factory=list)  # whether the step planned a new chunk
 
     def summary(self, target_period: float | None = None) -> dict[str, float]:
         out = {f"{s}_ms_median": 1e3 * float(np.median(v)) for s, v in self.stages.items() if v}
@@ -119,6 +120,7 @@ class RobotRunner:
             t4 = time.perf_counter()
             for name, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                 timing.stages[name].append(dt)
+            timing.planned.append(plan_index == 0)
             if record:
                 row = {"state": obs["agent_pos"], "action": action.astype(np.float32),
                        "point_cloud": p.history[-1]["point_cloud"], "depth": frame.depth,

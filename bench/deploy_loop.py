@@ -1,0 +1,92 @@
+"""Deploy-loop latency and control rate: Simple DP3 at 512 and 1024 points driving the real-time simulated robot.
+
+Run: python bench/deploy_loop.py [--steps 100]
+For each point count: 2 scripted lift demos, a 3-step training run (the network's cost does not depend on its
+weights), then `RobotRunner` at the dataset's 10 Hz against `SimRobot(realtime=True)` — the workcell ticking on the
+wall clock in its own thread, as a controller does — with the task camera. Reported: observation → first action
+(camera read to the chunk's first command, on the steps that plan), every stage's median, the achieved rate and the
+jitter of the loop period. Baseline in the same run: the same loop with the network call replaced by replaying the
+last chunk (what the loop costs without inference).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from dp3_toolkit.collect.robot_io import SimRobot
+from dp3_toolkit.policy.deploy import Policy
+from dp3_toolkit.policy.evaluate import make_eval_task
+from dp3_toolkit.policy.robot_loop import RobotRunner
+from dp3_toolkit.policy.train import TrainConfig, train
+
+BIN = Path(sys.executable).parent
+
+
+def checkpoint(tmp: Path, points: int) -> Path:
+    data = tmp / f"lift{points}.zarr"
+    subprocess.run([str(BIN / "dp3-collect"), "--source", "scripted", "--episodes", "2", "--out", str(data),
+                    "--no-mcap", "--num-points", str(points)], check=True, capture_output=True)
+    train(str(data), tmp / f"run{points}", cfg=TrainConfig(target_steps=3, batch_size=16, eval_episodes=0,
+                                                           device="cpu"), progress=False)
+    return tmp / f"run{points}" / "latest.pt"
+
+
+def measure(policy: Policy, steps: int, replay: bool) -> dict[str, float]:
+    robot = SimRobot.from_task(make_eval_task(policy.meta), seed=1000, realtime=True)
+    real_plan = policy.plan
+    if replay:  # the loop without inference: plan once, then hand out the same chunk
+        cached: list[np.ndarray] = []
+
+        def plan() -> np.ndarray:
+            if not cached:
+                cached.append(real_plan())
+            return cached[0]
+
+        policy.plan = plan  # type: ignore[method-assign]
+    try:
+        runner = RobotRunner(policy, robot, robot.camera(), robot.task.home_rotation)
+        out = runner.run_episode(steps, seed=0)
+    finally:
+        policy.plan = real_plan  # type: ignore[method-assign]
+        robot.close()
+    t = out.timing
+    idx = [i for i, planned in enumerate(t.planned) if planned][1:]  # the first plan warms torch up
+    first = [sum(t.stages[s][i] for s in ("sensor", "cloud", "network", "command")) for i in idx]
+    periods = np.asarray(t.periods[3:])  # from the second chunk on
+    return {"first_action_ms": 1e3 * float(np.median(first)),
+            "first_action_p95_ms": 1e3 * float(np.percentile(first, 95)),
+            "plan_ms": 1e3 * float(np.median([t.stages["network"][i] for i in idx])),
+            **t.summary(runner.period), "rate_hz": float(1 / periods.mean()), "jitter_ms": 1e3 * float(periods.std())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    print("| points | loop | observation → first action (median / p95) | sensor | cloud | network (planning steps) | command | "
+          "rate | jitter |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for points in (512, 1024):
+            policy = Policy.load(checkpoint(Path(tmp), points), device="cpu")
+            for replay in (True, False):
+                r = measure(policy, args.steps, replay)
+                print(f"| {points} | {'no inference (baseline)' if replay else 'Simple DP3'} | "
+                      f"{r['first_action_ms']:.1f} / {r['first_action_p95_ms']:.1f} ms | {r['sensor_ms_median']:.1f} | "
+                      f"{r['cloud_ms_median']:.1f} | {r['plan_ms']:.1f} | {r['command_ms_median']:.1f} | "
+                      f"{r['rate_hz']:.2f} Hz | {r['jitter_ms']:.1f} ms |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
