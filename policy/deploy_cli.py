@@ -34,7 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0, help="first scene seed (sim) and policy noise seed")
     ap.add_argument("--max-steps", type=int, help="control steps per rollout (default: the task's limit, or 300)")
-    ap.add_argument("--realtime", action="store_true", help="sim: the robot ticks on the wall clock by itself")
+    ap.add_argument("--realtime", action="store_true",
+                    help="sim: the robot runs in its own process on the wall clock, as hardware does (default: "
+                         "stepped with the loop, deterministic)")
+    ap.add_argument("--keep-partial", action="store_true",
+                    help="with --record: keep a rollout that the robot or camera cut short (marked failed)")
     ap.add_argument("--record", metavar="OUT.zarr", help="write every rollout as an episode of a new dataset")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--max-speed", type=float, default=0.25, help="real robots: TCP speed limit (m/s)")
@@ -61,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     from dp3_toolkit.policy.deploy import Policy
     from dp3_toolkit.policy.errors import DeploymentError
     from dp3_toolkit.policy.evaluate import check_task, make_eval_task, wilson_interval
-    from dp3_toolkit.policy.robot_loop import RobotRunner
+    from dp3_toolkit.policy.robot_loop import RobotRunner, RolloutInterrupted
 
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
@@ -71,11 +75,22 @@ def _run(args: argparse.Namespace) -> int:
     meta = policy.meta
     sim = args.robot.split(":")[0] == "sim"
     task = None
+    done = None
     if sim:
         task = make_eval_task(meta)
         check_task(policy, task)
-        robot = SimRobot.from_task(task, seed=args.seed, realtime=args.realtime)
+        if args.realtime:
+            from dp3_toolkit.collect.robot_io.sim_process import ProcessSimRobot
+            from dp3_toolkit.policy.evaluate import eval_task_spec
+
+            name, robot_name, cfg = eval_task_spec(meta)
+            robot = ProcessSimRobot(robot_name, name, cfg, seed=args.seed)
+            done = robot.is_success
+        else:
+            robot = SimRobot.from_task(task, seed=args.seed)
+            done = task.is_success
         home = task.home_rotation
+        print(f"robot: {robot.name}", flush=True)
     else:
         if args.camera == "sim":
             raise DeploymentError("a real robot needs a real camera: --camera realsense[:SERIAL] --calibration FILE")
@@ -93,17 +108,23 @@ def _run(args: argparse.Namespace) -> int:
                                                                period=1.0 / hz))
         robot.start_watchdog()
     camera, extrinsics = _camera(args, robot, policy, sim)
-    tick = robot.tick if sim and not args.realtime else None
+    tick = robot.tick if isinstance(robot, SimRobot) else None
     runner = RobotRunner(policy, robot, camera, home, extrinsics=extrinsics, tick=tick)
     max_steps = args.max_steps or (task.max_steps if task is not None else 300)
     results, episodes = [], []
+    interrupted = None
     try:
         for k in range(args.episodes):
             seed = args.seed + k
             if sim:
                 robot.reset(seed)
-            out = runner.run_episode(max_steps, done=task.is_success if task is not None else None,
-                                     record=bool(args.record), seed=seed)
+            try:
+                out = runner.run_episode(max_steps, done=done, record=bool(args.record), seed=seed)
+            except RolloutInterrupted as exc:
+                interrupted = exc
+                if args.keep_partial and exc.partial.frames is not None:
+                    episodes.append((seed, False, exc.partial.frames))
+                break
             success = out.success
             if success is None:
                 robot.stop()
@@ -117,9 +138,18 @@ def _run(args: argparse.Namespace) -> int:
                   f"{t.get('command_ms_median', 0):.1f} ms; {t.get('rate_hz', 0):.1f} Hz, jitter "
                   f"{t.get('jitter_ms', 0):.1f} ms", flush=True)
     finally:
-        robot.stop()
+        try:
+            robot.stop()
+        except WorkcellError:
+            pass  # the robot is gone; nothing left to stop
         camera.close()
         robot.close()
+    if interrupted is not None:
+        if args.record and episodes:
+            _write_record(args, policy, task, episodes, results)
+            print(f"recorded {len(episodes)} rollouts in {args.record}"
+                  + (" (the last one cut short)" if args.keep_partial else ""), flush=True)
+        raise interrupted
     ok = sum(r["success"] for r in results)
     lo, hi = wilson_interval(ok, len(results))
     print(f"{ok}/{len(results)} successful = {100 * ok / len(results):.0f} % (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)")

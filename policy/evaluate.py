@@ -39,6 +39,13 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 def make_eval_task(meta: dict[str, Any], render_rgb: bool = False):
     """The dataset's task with its camera, control rate, action mode and point-cloud processing."""
     from dp3_toolkit import collect
+
+    return collect.make_task(*eval_task_spec(meta, render_rgb))
+
+
+def eval_task_spec(meta: dict[str, Any], render_rgb: bool = False):
+    """(task name, robot, `TaskConfig`) of the dataset's task — what `make_eval_task` builds, in picklable form."""
+    from dp3_toolkit import collect
     from dp3_toolkit.collect.camera import CameraConfig
     from dp3_toolkit.collect.tasks import TASKS
 
@@ -59,7 +66,7 @@ def make_eval_task(meta: dict[str, Any], render_rgb: bool = False):
         outlier_neighbors=proc.outlier_neighbors, outlier_std=proc.outlier_std, fps=proc.fps,
         action_mode=meta.get("action_mode") or "absolute",
     )
-    return collect.make_task(task_name, robot, cfg)
+    return task_name, robot, cfg
 
 
 def check_task(policy: Policy, task) -> None:

@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from dp3_toolkit.collect.camera_source import CameraSource, frame_points
-from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotState
+from dp3_toolkit.collect.errors import CameraSourceError
+from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotIOError, RobotState
 from dp3_toolkit.collect.rotations import matrix_to_rotvec, rotvec_to_matrix
 from dp3_toolkit.policy.deploy import Policy
 from dp3_toolkit.policy.errors import DeploymentError
@@ -52,6 +53,14 @@ class Outcome:
     success: bool | None
     timing: Timing
     frames: dict[str, np.ndarray] | None = None
+
+
+class RolloutInterrupted(DeploymentError):
+    """The robot or the camera failed mid-rollout; ``partial`` holds what was recorded up to then."""
+
+    def __init__(self, message: str, partial: Outcome) -> None:
+        super().__init__(message)
+        self.partial = partial
 
 
 class RobotRunner:
@@ -90,9 +99,18 @@ class RobotRunner:
             p.seed(seed)
         timing = Timing()
         frames: dict[str, list] = {}
+        start = last = time.perf_counter()
+        try:
+            return self._loop(max_steps, done, record, timing, frames, start, last)
+        except (RobotIOError, CameraSourceError) as exc:
+            n = len(timing.stages["sensor"])
+            raise RolloutInterrupted(f"the rollout stopped after {n} steps: {exc}",
+                                     Outcome(n, False, timing, _stack(frames) if record and frames else None)) from exc
+
+    def _loop(self, max_steps, done, record, timing, frames, start, last) -> Outcome:
+        p = self.policy
         chunk: list[np.ndarray] = []
         plan_index = 0
-        start = last = time.perf_counter()
         for step in range(max_steps):
             t0 = time.perf_counter()
             if step:

@@ -100,3 +100,36 @@ def test_deploy_refusals(checkpoint, tmp_path):
     assert p.returncode == 1 and "differ from the training data's" in p.stderr
     p = deploy("--robot", "sim", "--record", tmp_path / "c.json")
     assert p.returncode == 1 and "already exists" in p.stderr
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_killing_the_robot_process_mid_rollout_stops_deploy_cleanly(checkpoint, tmp_path, keep):
+    """dp3-deploy --realtime drives the workcell in its own process; killed during the second rollout, the loop
+    stops with one clear error, the first rollout is recorded and the cut one is kept only when asked."""
+    import os
+    import signal
+    import time
+
+    rec = tmp_path / "r.zarr"
+    cmd = [str(BIN / "dp3-deploy"), str(checkpoint), "--robot", "sim", "--realtime", "--episodes", "3",
+           "--max-steps", "15", "--record", str(rec), "--device", "cpu", *(["--keep-partial"] if keep else [])]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pid = None
+    for line in proc.stdout:
+        if line.startswith("robot: "):
+            pid = int(line.split("process ")[1].rstrip(")\n"))
+        if line.startswith("rollout 0 "):
+            assert "Hz" in line
+            time.sleep(0.6)  # well into the second rollout (15 steps at 10 Hz)
+            os.kill(pid, signal.SIGKILL)
+            break
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    errors = [ln for ln in err.splitlines() if ln.startswith("dp3-deploy: error:")]
+    assert len(errors) == 1 and "is gone" in errors[0] and "the rollout stopped after" in errors[0]
+    ds = open_dataset(rec)
+    assert ds.n_episodes == (2 if keep else 1)
+    infos = list(ds.episodes())
+    assert infos[0].length == 15 and infos[0].seed == 0
+    if keep:
+        assert 0 < infos[1].length < 15 and not infos[1].success and infos[1].seed == 1
