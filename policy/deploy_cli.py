@@ -65,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     from dp3_toolkit.policy.deploy import Policy
     from dp3_toolkit.policy.errors import DeploymentError
     from dp3_toolkit.policy.evaluate import check_task, make_eval_task, wilson_interval
-    from dp3_toolkit.policy.robot_loop import RobotRunner, RolloutInterrupted
+    from dp3_toolkit.policy.robot_loop import Outcome, RobotRunner, RolloutInterrupted, Timing
 
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
@@ -116,9 +116,13 @@ def _run(args: argparse.Namespace) -> int:
     try:
         for k in range(args.episodes):
             seed = args.seed + k
-            if sim:
-                robot.reset(seed)
             try:
+                if sim:
+                    try:
+                        robot.reset(seed)
+                    except WorkcellError as exc:
+                        raise RolloutInterrupted(f"the robot could not start rollout {k}: {exc}",
+                                                 Outcome(0, False, Timing())) from exc
                 out = runner.run_episode(max_steps, done=done, record=bool(args.record), seed=seed)
             except RolloutInterrupted as exc:
                 interrupted = exc

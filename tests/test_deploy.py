@@ -112,7 +112,7 @@ def test_killing_the_robot_process_mid_rollout_stops_deploy_cleanly(checkpoint, 
 
     rec = tmp_path / "r.zarr"
     cmd = [str(BIN / "dp3-deploy"), str(checkpoint), "--robot", "sim", "--realtime", "--episodes", "3",
-           "--max-steps", "15", "--record", str(rec), "--device", "cpu", *(["--keep-partial"] if keep else [])]
+           "--max-steps", "30", "--record", str(rec), "--device", "cpu", *(["--keep-partial"] if keep else [])]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pid = None
     for line in proc.stdout:
@@ -120,7 +120,7 @@ def test_killing_the_robot_process_mid_rollout_stops_deploy_cleanly(checkpoint, 
             pid = int(line.split("process ")[1].rstrip(")\n"))
         if line.startswith("rollout 0 "):
             assert "Hz" in line
-            time.sleep(0.6)  # well into the second rollout (15 steps at 10 Hz)
+            time.sleep(1.5)  # well into the second rollout (30 steps at 10 Hz: about step 15)
             os.kill(pid, signal.SIGKILL)
             break
     out, err = proc.communicate(timeout=120)
@@ -130,6 +130,6 @@ def test_killing_the_robot_process_mid_rollout_stops_deploy_cleanly(checkpoint, 
     ds = open_dataset(rec)
     assert ds.n_episodes == (2 if keep else 1)
     infos = list(ds.episodes())
-    assert infos[0].length == 15 and infos[0].seed == 0
+    assert infos[0].length == 30 and infos[0].seed == 0
     if keep:
-        assert 0 < infos[1].length < 15 and not infos[1].success and infos[1].seed == 1
+        assert 0 < infos[1].length < 30 and not infos[1].success and infos[1].seed == 1
