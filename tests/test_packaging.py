@@ -23,7 +23,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("collect", "retarget", "dataset", "policy", "viewer")
 WHEELHOUSE = ROOT / ".wheelhouse"  # PyPI's `dataset` and its dependencies, downloaded by .ci/setup.sh --test
-COMMANDS = ("dp3-collect", "dp3-train", "dp3-eval", "dp3-view", "dp3-dataset", "dp3-retarget")
+COMMANDS = ("dp3-collect", "dp3-train", "dp3-eval", "dp3-view", "dp3-dataset", "dp3-retarget", "dp3-calibrate",
+            "dp3-deploy")
 
 
 @pytest.fixture(scope="module")
