@@ -3,8 +3,13 @@
     dp3-calibrate board --out board.png               # or board.pdf; print at 100 % and measure one square
     dp3-calibrate sim --setup eye-to-hand --out calib.json [--save-views DIR]
     dp3-calibrate solve DIR --setup eye-to-hand --out calib.json
+    dp3-calibrate capture --robot franka:HOST --camera realsense --setup eye-to-hand --views DIR --out calib.json
 
-``sim`` runs the guided calibration on the simulated workcell (robot poses, images, detection, solve) and prints
+``capture`` is the guided calibration on hardware: move the robot (hand guiding or the pendant) until the board is
+in view, press Enter to record the view and the robot's pose, and the guide says what is still needed; ``s`` +
+Enter solves once enough is there (``q`` stops; the views stay in DIR for ``solve``). With ``--robot sim`` the
+simulated rig stands in for robot and camera, moving to its next pose at each Enter. ``sim`` runs the guided
+calibration on the simulated workcell (robot poses, images, detection, solve) and prints
 the error against the model's ground truth. ``solve`` calibrates from a folder of captured views: ``views.json``
 (intrinsics and, per view, an image file and the robot's 4×4 ``T_base_flange`` in metres) beside the images —
 the format ``sim --save-views`` writes and any capture script can produce.
@@ -67,6 +72,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="calibration file to write (JSON)")
     s.add_argument("--save-views", metavar="DIR", help="also write the images and views.json (for `solve`)")
 
+    c = sub.add_parser("capture", help="guided calibration: record views from a robot and a camera, then solve")
+    c.add_argument("--robot", required=True, help="franka:HOST, xarm:IP, ur:IP, or sim (the simulated rig)")
+    c.add_argument("--camera", default="realsense", help="realsense[:SERIAL] (colour stream on), or sim with --robot sim")
+    c.add_argument("--setup", choices=("eye-to-hand", "eye-in-hand"), default="eye-to-hand")
+    c.add_argument("--views", required=True, metavar="DIR", help="folder for the recorded images and views.json")
+    c.add_argument("--out", required=True, help="calibration file to write (JSON)")
+    c.add_argument("--seed", type=int, default=0, help="sim: seed of the rig's pose sequence")
+    board_args(c, CharucoBoard())
+
     v = sub.add_parser("solve", help="calibrate from a folder of captured views (views.json + images)")
     v.add_argument("views", help=f"folder holding {VIEWS_FILE} and the images it names")
     v.add_argument("--setup", choices=("eye-to-hand", "eye-in-hand"), required=True)
@@ -78,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"board": _board, "sim": _sim, "solve": _solve}[args.command](args)
+        return {"board": _board, "sim": _sim, "solve": _solve, "capture": _capture}[args.command](args)
     except (CalibrationError, WorkcellError) as exc:
         print(f"dp3-calibrate: error: {exc}", file=sys.stderr)
         return 1
@@ -204,6 +218,129 @@ def _solve(args: argparse.Namespace) -> int:
                                   {"source": str(folder)})
     _summary(cal, Path(args.out))
     return 0
+
+
+def _capture(args: argparse.Namespace) -> int:
+    from dp3_toolkit.collect.camera_source import open_camera
+
+    setup = args.setup.replace("-", "_")
+    rig = None
+    if args.robot == "sim":
+        from dp3_toolkit.collect.calibration_sim import SimCalibrationRig
+
+        rig = SimCalibrationRig(setup)
+        board, operator = rig.board, iter(rig.poses(1000, seed=args.seed))
+        robot, camera = _RigRobot(rig), _RigCamera(rig)
+    else:
+        if args.camera == "sim":
+            raise CalibrationError("--camera sim is the simulated rig's camera; it needs --robot sim")
+        from dp3_toolkit.collect.robot_io import open_robot
+
+        board, operator = _parse_board(args), None
+        robot = open_robot(args.robot)
+        try:
+            camera = open_camera(args.camera)
+        except Exception:
+            robot.close()
+            raise
+    folder = Path(args.views)
+    folder.mkdir(parents=True, exist_ok=True)
+    poses, views, saved = [], [], []
+    K = dist = None
+    size = (0, 0)
+    print("Move the robot until the whole board is in view, then press Enter to record the view; 's' + Enter "
+          "solves, 'q' + Enter stops.", flush=True)
+    try:
+        for line in sys.stdin:
+            cmd = line.strip().lower()
+            if cmd in ("q", "quit"):
+                raise CalibrationError(f"stopped with {len(views)} usable views; they are in {folder} "
+                                       f"(dp3-calibrate solve {folder} --setup {args.setup} --out FILE)")
+            if cmd in ("s", "solve"):
+                if not views:
+                    print("no usable view yet", flush=True)
+                    continue
+                try:
+                    result = solve_hand_eye(setup, poses, views, K, dist)
+                except CalibrationError as exc:
+                    print(f"not yet: {exc}", flush=True)
+                    continue
+                info = camera.info if hasattr(camera, "info") else {}
+                cal = Calibration.from_result(result, K, dist, size[0], size[1], board, dict(info))
+                _summary(cal, Path(args.out))
+                if rig is not None:
+                    mm, deg = pose_error(cal.T, rig.ground_truth())
+                    print(f"against the simulator's ground truth: {mm:.2f} mm, {deg:.3f}°")
+                return 0
+            if operator is not None:
+                rig.move(*next(operator))  # the simulated operator moves the arm
+            frame = camera.read()
+            T = robot.state().tcp_matrix
+            if frame is None or frame.color is None:
+                raise CalibrationError(f"camera {args.camera} gives no colour image on its depth grid: calibration "
+                                       f"detects the board in colour (record colour, alignment on)")
+            K, size = np.asarray(frame.intrinsics, float), (frame.color.shape[1], frame.color.shape[0])
+            dist = _colour_distortion(camera)
+            i = len(saved)
+            name = f"{i:03d}.png"
+            cv2.imwrite(str(folder / name), np.ascontiguousarray(frame.color[:, :, ::-1]))
+            saved.append({"image": name, "T_base_flange": T.tolist()})
+            (folder / VIEWS_FILE).write_text(json.dumps({
+                "setup": setup, "board": board.to_dict(),
+                "intrinsics": {"K": K.tolist(), "distortion": dist.tolist(), "width": size[0], "height": size[1]},
+                "views": saved}, indent=1) + "\n")
+            view = detect_board(board, frame.color, K, dist)
+            _report(i, view, poses + ([T] if view is not None else []))
+            if view is not None:
+                poses.append(T)
+                views.append(view)
+        raise CalibrationError(f"input ended before 's' solved the calibration; the {len(saved)} views are in "
+                               f"{folder} (dp3-calibrate solve {folder} --setup {args.setup} --out FILE)")
+    finally:
+        camera.close()
+        robot.close()
+
+
+def _colour_distortion(camera) -> np.ndarray:
+    """The colour stream's OpenCV distortion coefficients when the device states Brown–Conrady ones, else zeros."""
+    c = (getattr(camera, "info", {}) or {}).get("color_intrinsics") or {}
+    if c.get("model") == "brown_conrady":
+        return np.asarray(c.get("coeffs", [0.0] * 5), float)
+    return np.zeros(5)
+
+
+class _RigRobot:
+    """The simulated rig as the robot a capture reads (the simulated operator moves it)."""
+
+    def __init__(self, rig) -> None:
+        self.rig = rig
+
+    def state(self):
+        from dp3_toolkit.collect.robot_io import RobotState
+
+        T = self.rig.flange_pose()
+        return RobotState(0.0, np.zeros(0), T[:3, 3], T[:3, :3], np.zeros(0))
+
+    def close(self) -> None:
+        self.rig.close()
+
+
+class _RigCamera:
+    """The simulated rig's camera as a capture source: colour and depth on one grid."""
+
+    info = {"kind": "mujoco-rig"}
+
+    def __init__(self, rig) -> None:
+        self.rig = rig
+
+    def read(self):
+        from dp3_toolkit.collect.camera_source import CameraFrame
+
+        r = self.rig
+        return CameraFrame(r.camera.render_depth(r.data), r.intrinsics, 0.0, r.render(), None)
+
+    def close(self) -> None:
+        pass
 
 
 def _report(i: int, view: BoardView | None, poses: list[np.ndarray]) -> None:

@@ -295,15 +295,17 @@ def reprocess(
     use_rgb: bool = False,
     voxel_size: float | None = None,
     outlier_neighbors: int = 0,
+    camera: dict[str, Any] | None = None,
     progress: Progress = _no_progress,
 ) -> int:
     """Regenerate every frame's cloud from stored depth and camera metadata into a new store at ``out``; the new
-    processing settings are recorded in its ``point_cloud_processing`` attribute."""
+    processing settings are recorded in its ``point_cloud_processing`` attribute. ``camera`` replaces the stored
+    camera record (e.g. a new calibration's extrinsics) and is written to the new store."""
     p, o = str(path), str(out)
     ds = open_dataset(p)
     if Path(o).exists():
         raise DatasetError(f"{o} already exists; reprocess writes a new dataset, choose another output path")
-    cam = ds.attrs.get("camera") or {}
+    cam = camera if camera is not None else (ds.attrs.get("camera") or {})
     moving = "T_flange_camera" in cam and "home_rotation" in ds.attrs and "state" in ds.keys  # eye-in-hand
     if "depth" not in ds.keys or "intrinsics" not in cam or not ("extrinsics" in cam or moving):
         raise DatasetError(f"{p}: reprocessing needs data/depth and camera intrinsics/extrinsics in the metadata")
@@ -326,7 +328,7 @@ def reprocess(
             clouds.append(proc(pts[valid], colors))
         return {**frames, "point_cloud": np.stack(clouds)}
 
-    meta = {**ds.attrs, "num_points": n, "point_channels": proc.config.channels,
+    meta = {**ds.attrs, "camera": cam, "num_points": n, "point_channels": proc.config.channels,
             "crop_box": crop.as_list() if crop else None, PROCESSING_KEY: proc.config.to_record(),
             "reprocessed_from": p}
     def build(tmp: str) -> None:

@@ -186,3 +186,29 @@ def test_bad_boards_and_files_are_refused(tmp_path):
     path.write_text(json.dumps(doc))
     with pytest.raises(CalibrationError, match="lacks or garbles field 'intrinsics'"):
         Calibration.load(path)
+
+
+def test_guided_capture_records_views_from_a_robot_and_a_camera(tmp_path):
+    """`capture` reads the robot's pose and the camera's colour frame at each Enter, says what is missing, and
+    solves on 's' once the views suffice; with --robot sim the rig stands in for both."""
+    views, out = tmp_path / "views", tmp_path / "cap.json"
+    p = subprocess.run([CALIBRATE, "capture", "--robot", "sim", "--camera", "sim", "--views", str(views), "--out",
+                        str(out)], input="\n" * 4 + "s\n" + "\n" * 8 + "s\n", capture_output=True, text=True,
+                       timeout=300, check=False)
+    assert p.returncode == 0, p.stderr
+    assert "not yet: not enough to calibrate: 6 more pose(s)" in p.stdout
+    m = re.search(r"ground truth: ([\d.]+) mm, ([\d.]+)°", p.stdout)
+    assert m and float(m[1]) < 2.0 and float(m[2]) < 0.2
+    assert Calibration.load(out).n_poses == 12
+    assert len(json.loads((views / "views.json").read_text())["views"]) == 12  # written as they were taken
+    again = run("solve", views, "--setup", "eye-to-hand", "--out", tmp_path / "again.json")
+    assert again.returncode == 0
+    np.testing.assert_allclose(Calibration.load(tmp_path / "again.json").T, Calibration.load(out).T, atol=1e-6)
+    # Stopping early keeps the views and says how to go on; real hardware that is absent is one clear error.
+    p = subprocess.run([CALIBRATE, "capture", "--robot", "sim", "--camera", "sim", "--views", str(tmp_path / "v2"),
+                        "--out", str(tmp_path / "x.json")], input="\n\nq\n", capture_output=True, text=True,
+                       timeout=300, check=False)
+    assert p.returncode == 1 and "stopped with 2 usable views" in p.stderr and not (tmp_path / "x.json").exists()
+    p = run("capture", "--robot", "xarm:127.0.0.1", "--camera", "realsense", "--views", tmp_path / "v3", "--out",
+            tmp_path / "y.json")
+    assert p.returncode == 1 and "cannot reach the xArm" in p.stderr

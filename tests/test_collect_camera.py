@@ -157,3 +157,38 @@ def test_eye_in_hand_camera_moves_with_the_tcp_in_the_dataset_and_the_viewer(tmp
     finally:
         viewer.stop()
         server.stop()
+
+
+def test_viewer_places_the_camera_by_another_calibration_file(tmp_path):
+    """dp3-view --calibration: a new calibration (the camera found 5 cm off) moves the frustum, the uncropped depth
+    and, written back, the re-processed clouds — the recording itself is unchanged."""
+    import socket
+
+    from dp3_toolkit.viewer.cli import serve
+
+    rec = make_recording(tmp_path, 130)
+    out = tmp_path / "real.zarr"
+    p = run("--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1", "--num-points", "128",
+            "--camera", f"realsense-file:{rec}", "--calibration", calibration(tmp_path, StreamIntrinsics.from_rs(
+                COLOR).K), "--out", out, "--no-mcap")
+    assert p.returncode == 0, p.stderr
+    moved = camera_to_base()
+    moved[:3, 3] += [0.0, 0.05, 0.0]
+    new = Calibration("eye_to_hand", moved, StreamIntrinsics.from_rs(COLOR).K, np.zeros(5), W, H, CharucoBoard(),
+                      {"hand_eye_mm": 0.4}, 14).save(tmp_path / "new.json")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server, viewer, _ = serve(str(out), port=port, calibration=str(new))
+    try:
+        np.testing.assert_allclose(viewer.frustum.position, moved[:3, 3], atol=1e-6)
+        copy = open_dataset(viewer.write_crop())
+    finally:
+        viewer.stop()
+        server.stop()
+    np.testing.assert_allclose(copy.attrs["camera"]["extrinsics"], moved)
+    old = open_dataset(out)
+    np.testing.assert_allclose(old.attrs["camera"]["extrinsics"], camera_to_base())  # the recording is unchanged
+    a, b = old.episode(0)["point_cloud"][0], copy.episode(0)["point_cloud"][0]
+    real = lambda c: c[np.abs(c).sum(1) > 0]  # noqa: E731
+    assert abs(real(b)[:, 1].mean() - real(a)[:, 1].mean() - 0.05) < 0.01  # the same wall, 5 cm along y

@@ -74,11 +74,27 @@ def _polyline(points: np.ndarray) -> np.ndarray:
 
 
 class DatasetViewer:
-    def __init__(self, dataset: Dataset, server: viser.ViserServer, policy: Any = None) -> None:
-        """``policy``: an optional `dp3_toolkit.policy.deploy.Policy` whose planned chunks are drawn."""
+    def __init__(self, dataset: Dataset, server: viser.ViserServer, policy: Any = None, calibration: Any = None,
+                 calibration_path: str | None = None) -> None:
+        """``policy``: an optional `dp3_toolkit.policy.deploy.Policy` whose planned chunks are drawn;
+        ``calibration``: a `Calibration` that places the camera instead of the dataset's metadata."""
         self.ds = dataset
         self.server = server
         self.attrs = dataset.attrs
+        self.calibration = calibration
+        if calibration is not None:  # the file's camera pose replaces the recording's, for this view only
+            cam = {**(self.attrs.get("camera") or {})}
+            cam.pop("extrinsics", None)
+            cam.pop("T_flange_camera", None)
+            cam.setdefault("intrinsics", calibration.intrinsics.tolist())
+            cam.setdefault("width", calibration.width)
+            cam.setdefault("height", calibration.height)
+            if calibration.setup == "eye_to_hand":
+                cam["extrinsics"] = calibration.camera_to_base().tolist()
+            else:
+                cam["T_flange_camera"] = calibration.T.tolist()
+            self.attrs = {**self.attrs, "camera": cam}
+        self.calibration_path = calibration_path
         self.policy = policy
         action_names = list(self.attrs.get("action_names") or [])
         self.ee = [action_names.index(n) for n in ("ee_x", "ee_y", "ee_z")] if {"ee_x", "ee_y", "ee_z"} <= set(
@@ -141,6 +157,11 @@ class DatasetViewer:
         name = self.attrs.get("task") or "dataset"
         robot = self.attrs.get("robot") or "unknown robot"
         gui.add_markdown(f"**{name}** · {robot} · {self.ds.n_episodes} episodes · {self.ds.n_frames} frames")
+        if self.calibration is not None:
+            r = self.calibration.residuals
+            gui.add_markdown(f"camera placed by `{self.calibration_path}` ({self.calibration.setup}, "
+                             f"{self.calibration.date}, hand–eye {r.get('hand_eye_mm', float('nan')):.2f} mm): the "
+                             f"frustum and the grey uncropped depth use it; the stored clouds keep the recording's")
         labels = [self._episode_label(i) for i in range(self.ds.n_episodes)]
         self.labels = labels
         self.episode_dd = gui.add_dropdown("Episode", labels, initial_value=labels[0])
@@ -274,10 +295,11 @@ class DatasetViewer:
                 break
             k += 1
         old = processing_from_attrs(self.attrs)
+        cam = self.attrs["camera"] if self.calibration is not None else None
         try:
             reprocess(src, out, crop=CropBox(tuple(self.crop[0]), tuple(self.crop[1])),
                       use_rgb=bool(old and old.use_rgb), voxel_size=old.voxel_size if old else None,
-                      outlier_neighbors=old.outlier_neighbors if old else 0)
+                      outlier_neighbors=old.outlier_neighbors if old else 0, camera=cam)
         except (DatasetError, ValueError) as exc:
             self.crop_md.content = f"not written: {exc}"
             raise

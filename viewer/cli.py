@@ -51,7 +51,7 @@ def load_policy(checkpoint: str, ds):
 
 
 def serve(path: str, host: str = "127.0.0.1", port: int = 8080, storage_options: dict | None = None,
-          policy: str | None = None):
+          policy: str | None = None, calibration: str | None = None):
     """Open the dataset and start the viewer; returns (server, viewer, url). The caller keeps it running."""
     import viser
 
@@ -61,9 +61,18 @@ def serve(path: str, host: str = "127.0.0.1", port: int = 8080, storage_options:
     if ds.n_episodes == 0:
         raise ViewerError(f"{path}: the dataset has no episodes to show; record some with dp3-collect first")
     planner = load_policy(policy, ds) if policy else None
+    cal = None
+    if calibration:
+        from dp3_toolkit.collect.calibration import Calibration
+        from dp3_toolkit.collect.errors import CalibrationError
+
+        try:
+            cal = Calibration.load(calibration)
+        except CalibrationError as exc:
+            raise ViewerError(str(exc)) from None
     check_port(host, port)
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    viewer = DatasetViewer(ds, server, policy=planner)
+    viewer = DatasetViewer(ds, server, policy=planner, calibration=cal, calibration_path=calibration)
     threading.Thread(target=viewer.play_loop, daemon=True).start()
     return server, viewer, f"http://{host}:{server.get_port()}"
 
@@ -75,9 +84,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0 to share on the network)")
     ap.add_argument("--policy", metavar="CHECKPOINT",
                     help="draw the chunk this checkpoint would plan at each frame beside the recorded actions")
+    ap.add_argument("--calibration", metavar="FILE",
+                    help="place the camera by this dp3-calibrate file instead of the recording's (frustum, uncropped "
+                         "depth, and the crop box's re-processed copy)")
     args = ap.parse_args(argv)
     try:
-        server, viewer, url = serve(args.dataset, args.host, args.port, policy=args.policy)
+        server, viewer, url = serve(args.dataset, args.host, args.port, policy=args.policy,
+                                    calibration=args.calibration)
     except (DatasetError, ViewerError) as exc:
         print(f"dp3-view: error: {exc}", file=sys.stderr)
         return 1
