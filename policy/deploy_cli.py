@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--workspace", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                     help="real robots: the TCP box (m, base frame; default: the dataset's crop box)")
     ap.add_argument("--json", help="also write the results (success, timing) as JSON")
+    ap.add_argument("--port", type=int, default=8081, help="browser view: the cloud, the planned path and a STOP button")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--no-browser", action="store_true", help="no browser view (Esc or space in the terminal stops)")
     return ap
 
 
@@ -110,11 +113,27 @@ def _run(args: argparse.Namespace) -> int:
     camera, extrinsics = _camera(args, robot, policy, sim)
     tick = robot.tick if isinstance(robot, SimRobot) else None
     runner = RobotRunner(policy, robot, camera, home, extrinsics=extrinsics, tick=tick)
+    import contextlib
+
+    from dp3_toolkit.collect.terminal import TerminalKeys
+    from dp3_toolkit.policy.deploy_view import DeployView, TerminalStop
+
+    view = None
+    if not args.no_browser:
+        view = DeployView(runner, robot, args.host, args.port, meta.get("crop_box"))
+        print(f"browser view (STOP button): {view.url}", flush=True)
+    current = {"rollout": 0}
+    if view is not None:
+        runner.on_step = lambda info: view.update({**info, "rollout": current["rollout"]})
+    stop_keys = TerminalStop(runner, robot) if TerminalKeys.available() else contextlib.nullcontext()
     max_steps = args.max_steps or (task.max_steps if task is not None else 300)
     results, episodes = [], []
     interrupted = None
+    stack = contextlib.ExitStack()
     try:
+        stack.enter_context(stop_keys)
         for k in range(args.episodes):
+            current["rollout"] = k
             seed = args.seed + k
             try:
                 if sim:
@@ -142,12 +161,15 @@ def _run(args: argparse.Namespace) -> int:
                   f"{t.get('command_ms_median', 0):.1f} ms; {t.get('rate_hz', 0):.1f} Hz, jitter "
                   f"{t.get('jitter_ms', 0):.1f} ms", flush=True)
     finally:
+        stack.close()
         try:
             robot.stop()
         except WorkcellError:
             pass  # the robot is gone; nothing left to stop
         camera.close()
         robot.close()
+        if view is not None:
+            view.close()
     if interrupted is not None:
         if args.record and episodes:
             _write_record(args, policy, task, episodes, results)

@@ -12,6 +12,7 @@ command), and so is the loop period, so achieved rate and jitter are measured, n
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -73,6 +74,8 @@ class RobotRunner:
         self.home = np.asarray(home_rotation, float)
         self.extrinsics = extrinsics
         self.tick = tick
+        self.stop_event = threading.Event()  # set by the operator's stop (browser button, terminal key)
+        self.on_step: Callable[[dict], None] | None = None  # e.g. the browser view's update
         hz = policy.meta.get("control_hz")
         self.period = 1.0 / float(hz) if hz else 0.1
         n_tool = len(policy.state_names) - 6
@@ -112,6 +115,9 @@ class RobotRunner:
         chunk: list[np.ndarray] = []
         plan_index = 0
         for step in range(max_steps):
+            if self.stop_event.is_set():
+                self.robot.stop()
+                raise RobotIOError("stopped by the operator")
             t0 = time.perf_counter()
             if step:
                 timing.periods.append(t0 - last)
@@ -139,6 +145,10 @@ class RobotRunner:
             for name, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                 timing.stages[name].append(dt)
             timing.planned.append(plan_index == 0)
+            if self.on_step is not None:
+                self.on_step({"step": step, "point_cloud": p.history[-1]["point_cloud"], "agent_pos": obs["agent_pos"],
+                              "plan": p.last_plan, "action": action,
+                              "stage_ms": {k: 1e3 * timing.stages[k][-1] for k in STAGES}})
             if record:
                 row = {"state": obs["agent_pos"], "action": action.astype(np.float32),
                        "point_cloud": p.history[-1]["point_cloud"], "depth": frame.depth,

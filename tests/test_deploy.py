@@ -133,3 +133,78 @@ def test_killing_the_robot_process_mid_rollout_stops_deploy_cleanly(checkpoint, 
     assert infos[0].length == 30 and infos[0].seed == 0
     if keep:
         assert 0 < infos[1].length < 30 and not infos[1].success and infos[1].seed == 1
+
+
+@pytest.mark.skipif(not __import__("cdp").CHROMIUM, reason="chromium is not installed")
+def test_operator_stop_from_the_browser_view(checkpoint):
+    """The deploy view shows the policy's cloud and plan; its STOP button, clicked in Chromium, ends the rollout."""
+    import threading
+    import time
+
+    from cdp import Browser
+
+    from dp3_toolkit.policy.deploy_view import DeployView
+    from dp3_toolkit.policy.robot_loop import RolloutInterrupted
+
+    policy = Policy.load(checkpoint, device="cpu")
+    robot = SimRobot.from_task(make_eval_task(policy.meta), seed=1000, realtime=True)
+    runner = RobotRunner(policy, robot, robot.camera(), robot.task.home_rotation)
+    view = DeployView(runner, robot, port=0, crop=policy.meta.get("crop_box"))
+    runner.on_step = lambda info: view.update({**info, "rollout": 0})
+    clicked: dict = {}
+    browser = Browser()
+
+    def operator():  # the rollout renders in this (the GL) thread; the operator clicks from another
+        while view.steps < 5:
+            time.sleep(0.05)
+        clicked["cloud"], clicked["status"] = view.cloud.count, view.status.content
+        clicked["ok"] = browser.evaluate(
+            "(() => { const b = [...document.querySelectorAll('button')].find(b => b.textContent.trim() === 'STOP');"
+            " if (b) b.click(); return !!b; })()")
+
+    try:
+        browser.open(view.url, wait=8)
+        threading.Thread(target=operator, daemon=True).start()
+        with pytest.raises(RolloutInterrupted, match="stopped by the operator") as info:
+            runner.run_episode(300, seed=0)
+        assert clicked["ok"] and clicked["cloud"] > 20 and "step" in clicked["status"]
+        assert 5 <= info.value.partial.steps < 300
+        q_hold, _ = robot.targets
+        time.sleep(0.3)
+        np.testing.assert_allclose(robot.targets[0], q_hold)  # holding: no new targets after the stop
+    finally:
+        browser.close()
+        view.close()
+        robot.close()
+
+
+def test_operator_stop_from_the_terminal(checkpoint):
+    """Esc in dp3-deploy's terminal (a pseudo-terminal here) stops the rollout with one clear error."""
+    import os
+    import pty
+    import select
+    import time
+
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([str(BIN / "dp3-deploy"), str(checkpoint), "--robot", "sim", "--realtime", "--no-browser",
+                             "--episodes", "1", "--max-steps", "400", "--device", "cpu"],
+                            stdin=slave, stdout=slave, stderr=slave, close_fds=True)
+    os.close(slave)
+    out = b""
+    end = time.time() + 120
+    sent = None
+    while time.time() < end and proc.poll() is None:
+        if select.select([master], [], [], 0.05)[0]:
+            try:
+                out += os.read(master, 65536)
+            except OSError:
+                break
+        if sent is None and b"robot: " in out:
+            sent = time.time() + 3.0  # let the rollout run for a while
+        if sent is not None and time.time() > sent:
+            os.write(master, b"\x1b")
+            sent = float("inf")
+    rc = proc.wait(timeout=30)
+    os.close(master)
+    text = out.decode(errors="replace")
+    assert rc == 1 and "stopped by the operator" in text, text[-2000:]
