@@ -324,7 +324,10 @@ class RealSenseSource(CameraSource):
             ci = getattr(rs.camera_info, key)
             if dev.supports(ci):
                 info[key] = dev.get_info(ci)
-        self._depth_scale = float(depth_sensor.get_depth_scale()) if hasattr(depth_sensor, "get_depth_scale") else 1e-3
+        ds = depth_sensor.as_depth_sensor() if depth_sensor.is_depth_sensor() else None
+        if ds is None:
+            raise CameraSourceError("the depth stream's sensor reports no depth scale (not a depth sensor)")
+        self._depth_scale = float(ds.get_depth_scale())
         options = {}
         for opt in depth_sensor.get_supported_options():
             try:

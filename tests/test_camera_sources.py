@@ -218,3 +218,13 @@ def test_a_bag_written_by_an_older_sdk_plays_back(tmp_path):
     for i, f in enumerate(frames):
         np.testing.assert_array_equal(f.depth, raw[i].astype(np.float32) * np.float32(src.info["depth_scale"]))
     np.testing.assert_array_equal(frames[0].intrinsics, d.K)
+
+
+def test_the_devices_depth_scale_is_read_not_assumed(tmp_path):
+    """A camera with 0.1 mm depth units (as D405s report): metres are raw × that scale, not × 1 mm."""
+    raw = np.full((3, H, W), 8000, np.uint16)  # 0.8 m at 0.1 mm per unit
+    path = write_recording(tmp_path / "fine.db3", raw, None, D_INTR, units=0.0001)
+    with RealSenseSource.open_recording(path, RealSenseConfig(align_to_color=False)) as src:
+        f = src.read()
+    assert src.info["depth_scale"] == pytest.approx(1e-4)
+    np.testing.assert_allclose(f.depth, 0.8, atol=1e-6)
