@@ -18,6 +18,26 @@ def shared() -> Path:
     return SHARED
 
 
+@pytest.fixture(scope="session")
+def lift_run(tmp_path_factory):
+    """Two recorded lift demos (with depth, 128 points) and a 3-step training run on them with the default recipe:
+    a real checkpoint of the real pipeline, shared by the deployment tests (its weights need not be good)."""
+    import subprocess
+    import sys
+
+    from dp3_toolkit.policy.train import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("lift_run")
+    data = root / "lift.zarr"
+    r = subprocess.run([str(Path(sys.executable).parent / "dp3-collect"), "--source", "scripted", "--episodes", "2",
+                        "--out", str(data), "--no-mcap", "--num-points", "128"], capture_output=True, text=True,
+                       timeout=300, check=False)
+    assert r.returncode == 0, r.stderr
+    train(str(data), root / "run", cfg=TrainConfig(target_steps=3, batch_size=16, eval_episodes=0, device="cpu"),
+          progress=False)
+    return data, root / "run" / "latest.pt"
+
+
 _DESELECTED: list = []
 
 

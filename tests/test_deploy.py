@@ -21,21 +21,13 @@ from dp3_toolkit.policy.deploy import Policy
 from dp3_toolkit.policy.errors import DeploymentError
 from dp3_toolkit.policy.evaluate import make_eval_task, rollout
 from dp3_toolkit.policy.robot_loop import RobotRunner
-from dp3_toolkit.policy.train import TrainConfig, train
 
 BIN = Path(sys.executable).parent
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    root = tmp_path_factory.mktemp("deploy_loop")
-    data = root / "lift.zarr"
-    r = subprocess.run([str(BIN / "dp3-collect"), "--source", "scripted", "--episodes", "2", "--out", str(data),
-                        "--no-mcap", "--num-points", "128"], capture_output=True, text=True, timeout=300, check=False)
-    assert r.returncode == 0, r.stderr
-    train(str(data), root / "run", cfg=TrainConfig(target_steps=3, batch_size=16, eval_episodes=0, device="cpu"),
-          progress=False)
-    return root / "run" / "latest.pt"
+def checkpoint(lift_run):
+    return lift_run[1]
 
 
 def test_robot_loop_plans_what_dp3_eval_plans(checkpoint):

@@ -4,7 +4,6 @@ Also: layout, processing and camera refusals, and `dp3-eval` using the same stre
 
 from __future__ import annotations
 
-import subprocess
 import sys
 import warnings
 from pathlib import Path
@@ -20,22 +19,14 @@ from dp3_toolkit.policy.data import TrainingData
 from dp3_toolkit.policy.deploy import Policy
 from dp3_toolkit.policy.errors import DeploymentError
 from dp3_toolkit.policy.normalizer import Normalizer
-from dp3_toolkit.policy.train import TrainConfig, train
 
 BIN = Path(sys.executable).parent
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """Two recorded lift demos (with depth) and a short training run on them, with the default recipe."""
-    root = tmp_path_factory.mktemp("deploy")
-    data = root / "lift.zarr"
-    r = subprocess.run([str(BIN / "dp3-collect"), "--source", "scripted", "--episodes", "2", "--out", str(data),
-                        "--no-mcap", "--num-points", "128"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    train(str(data), root / "run", cfg=TrainConfig(target_steps=3, batch_size=16, eval_episodes=0, device="cpu"),
-          progress=False)
-    return data, root / "run" / "latest.pt"
+def run(lift_run):
+    """Two recorded lift demos (with depth) and a short training run on them, with the default recipe (conftest)."""
+    return lift_run
 
 
 class Spy:
