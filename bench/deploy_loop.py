@@ -1,12 +1,13 @@
 """Deploy-loop latency and control rate: Simple DP3 at 512 and 1024 points driving the real-time simulated robot.
 
-Run: python bench/deploy_loop.py [--steps 100]
+Run: python bench/deploy_loop.py [--steps 100] [--threads N] [--process]
 For each point count: 2 scripted lift demos, a 3-step training run (the network's cost does not depend on its
 weights), then `RobotRunner` at the dataset's 10 Hz against `SimRobot(realtime=True)` — the workcell ticking on the
-wall clock in its own thread, as a controller does — with the task camera. Reported: observation → first action
-(camera read to the chunk's first command, on the steps that plan), every stage's median, the achieved rate and the
-jitter of the loop period. Baseline in the same run: the same loop with the network call replaced by replaying the
-last chunk (what the loop costs without inference).
+wall clock in its own thread, as a controller does; with ``--process`` in its own process, `ProcessSimRobot`, as
+`dp3-deploy --realtime` runs it and as a robot controller is — with the task camera. Reported: observation →
+first action (camera read to the chunk's first command, on the steps that plan), every stage's median, the achieved
+rate and the jitter of the loop period. Baseline in the same run: the same loop with the network call replaced by
+replaying the last chunk (what the loop costs without inference).
 """
 
 from __future__ import annotations
@@ -37,8 +38,17 @@ def checkpoint(tmp: Path, points: int) -> Path:
     return tmp / f"run{points}" / "latest.pt"
 
 
-def measure(policy: Policy, steps: int, replay: bool) -> dict[str, float]:
-    robot = SimRobot.from_task(make_eval_task(policy.meta), seed=1000, realtime=True)
+def measure(policy: Policy, steps: int, replay: bool, process: bool = False) -> dict[str, float]:
+    if process:
+        from dp3_toolkit.collect.robot_io.sim_process import ProcessSimRobot
+        from dp3_toolkit.policy.evaluate import eval_task_spec
+
+        name, robot_name, cfg = eval_task_spec(policy.meta)
+        robot = ProcessSimRobot(robot_name, name, cfg, seed=1000)
+        home = robot.home_rotation
+    else:
+        robot = SimRobot.from_task(make_eval_task(policy.meta), seed=1000, realtime=True)
+        home = robot.task.home_rotation
     real_plan = policy.plan
     if replay:  # the loop without inference: plan once, then hand out the same chunk
         cached: list[np.ndarray] = []
@@ -50,7 +60,7 @@ def measure(policy: Policy, steps: int, replay: bool) -> dict[str, float]:
 
         policy.plan = plan  # type: ignore[method-assign]
     try:
-        runner = RobotRunner(policy, robot, robot.camera(), robot.task.home_rotation)
+        runner = RobotRunner(policy, robot, robot.camera(), home)
         out = runner.run_episode(steps, seed=0)
     finally:
         policy.plan = real_plan  # type: ignore[method-assign]
@@ -65,10 +75,31 @@ def measure(policy: Policy, steps: int, replay: bool) -> dict[str, float]:
             **t.summary(runner.period), "rate_hz": float(1 / periods.mean()), "jitter_ms": 1e3 * float(periods.std())}
 
 
+def plan_alone(policy: Policy, gap: float, n: int = 15) -> float:
+    """Median `Policy.plan` time (ms) on a fixed observation, calls ``gap`` seconds apart (the loop plans every Ta
+    steps, so the network runs after an idle gap)."""
+    import time
+
+    task = make_eval_task(policy.meta)
+    obs, _ = task.reset(1000)
+    task.close()
+    policy.reset()
+    for _ in range(policy.config.n_obs_steps):
+        policy.observe({"point_cloud": obs["point_cloud"], "agent_pos": obs["agent_pos"]})
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        policy.plan()
+        times.append(time.perf_counter() - t0)
+        time.sleep(gap)
+    return 1e3 * float(np.median(times[3:]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--process", action="store_true", help="the simulated robot in its own process")
     args = ap.parse_args()
     if args.threads:
         import torch
@@ -80,8 +111,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for points in (512, 1024):
             policy = Policy.load(checkpoint(Path(tmp), points), device="cpu")
+            alone = [plan_alone(policy, gap) for gap in (0.0, 0.1, 0.3)]
+            print(f"<!-- {points} points: Policy.plan alone {alone[0]:.1f} ms back to back, {alone[1]:.1f} ms 0.1 s "
+                  f"apart, {alone[2]:.1f} ms 0.3 s apart -->", flush=True)
             for replay in (True, False):
-                r = measure(policy, args.steps, replay)
+                r = measure(policy, args.steps, replay, args.process)
                 print(f"| {points} | {'no inference (baseline)' if replay else 'Simple DP3'} | "
                       f"{r['first_action_ms']:.1f} / {r['first_action_p95_ms']:.1f} ms | {r['sensor_ms_median']:.1f} | "
                       f"{r['cloud_ms_median']:.1f} | {r['plan_ms']:.1f} | {r['command_ms_median']:.1f} | "

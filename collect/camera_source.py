@@ -71,6 +71,36 @@ class CameraSource(ABC):
         self.close()
 
 
+def camera_metadata(source: CameraSource, spec: str, calibration: Any = None,
+                    calibration_path: str | None = None) -> dict[str, Any]:
+    """The dataset's ``camera`` attribute for a camera source: its kind and serial, the device's own description,
+    the depth grid and its intrinsics, and the calibration that places it (``calibration``: a
+    `calibration.Calibration`) — the fixed camera-to-base transform, or the flange-to-camera one for eye-in-hand.
+    Without a calibration, the first frame's own extrinsics (a simulated camera) are recorded."""
+    first = source.peek() or source.read()
+    info = source.info
+    serial = info.get("serial_number") or info.get("serial")
+    kind = info.get("kind", "camera")
+    name = f"{kind}:{serial}" if serial else (info.get("name") if kind == "mujoco" else None) or kind
+    cam: dict[str, Any] = {"name": name, "source": {**info, "spec": spec}}
+    if first is not None:
+        cam.update(width=int(first.depth.shape[1]), height=int(first.depth.shape[0]),
+                   intrinsics=np.asarray(first.intrinsics).tolist())
+    if calibration is not None:
+        cal = calibration
+        if first is None:
+            cam.update(width=cal.width, height=cal.height, intrinsics=np.asarray(cal.intrinsics).tolist())
+        cam["calibration"] = {"path": str(calibration_path), "setup": cal.setup, "date": cal.date,
+                              "residuals": cal.residuals, "n_poses": cal.n_poses}
+        if cal.setup == "eye_to_hand":
+            cam["extrinsics"] = cal.camera_to_base().tolist()
+        else:
+            cam["T_flange_camera"] = cal.T.tolist()
+    elif first is not None and first.extrinsics is not None:
+        cam["extrinsics"] = np.asarray(first.extrinsics).tolist()
+    return cam
+
+
 def frame_points(frame: CameraFrame, extrinsics: np.ndarray, use_rgb: bool = False
                  ) -> tuple[np.ndarray, np.ndarray | None]:
     """Exact back-projection of the frame's valid depth pixels into the base frame (with their colours)."""

@@ -7,6 +7,14 @@ Examples::
     dp3-collect --robot allegro --task drill --source scripted --workers 2
     dp3-collect --robot allegro --hand-source webcam:0                   # hand tracking, browser view
     dp3-collect --robot allegro --hand-source video:hand.mp4 --no-browser --keep-failures   # headless replay
+    dp3-collect --robot franka:172.16.0.2 --camera realsense --calibration calib.json \
+        --workspace 0.3 -0.3 0.02 0.75 0.3 0.5 --task pick_cube --no-browser   # a real arm, over SSH
+    dp3-collect --robot sim:gripper --no-browser      # the workcell in its own real-time process, as a real arm
+
+``--robot gripper|allegro`` is the simulated task in this process. ``--robot sim[:ROBOT]``, ``franka:HOST``,
+``xarm:IP`` and ``ur:IP`` go through the robot interface and its safety layer (workspace box, TCP speed, watchdog):
+the same teleop and the same dataset layout; without a success detector (hardware) saving an episode (Enter) marks
+it successful.
 """
 
 from __future__ import annotations
@@ -15,6 +23,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from dp3_toolkit.collect._gl import choose_gl_backend
 
@@ -33,7 +43,10 @@ from dp3_toolkit.dataset.store import DatasetWriter, open_dataset  # noqa: E402
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="dp3-collect", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--robot", default="gripper", help=f"robot ({', '.join(list_robots())}); default gripper")
+    ap.add_argument("--robot", default="gripper",
+                    help=f"robot: {', '.join(list_robots())} (the simulated task, default gripper), or through the "
+                         f"robot interface: sim[:ROBOT] (the workcell in its own real-time process), franka:HOST, "
+                         f"xarm:IP, ur:IP")
     ap.add_argument("--task", help="task (default: the robot's short task: lift for gripper, hand_lift for allegro)")
     ap.add_argument("--out", help="dataset path (default data/<task>.zarr); an existing dataset is appended to")
     ap.add_argument("--source", choices=("keyboard", "hand", "scripted"),
@@ -76,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="finger retargeting cost (hand source)")
     ap.add_argument("--workspace-scale", type=float, default=1.0,
                     help="hand source: robot motion per metre of wrist motion")
+    ap.add_argument("--workspace", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                    help="robot interface: the box the TCP is kept in (m, base frame; needed for real arms; "
+                         "default for sim: the task's crop box)")
+    ap.add_argument("--crop", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                    help="real arms: the point-cloud crop box (m, base frame; default: --workspace)")
+    ap.add_argument("--max-speed", type=float, default=0.25, help="robot interface: TCP speed limit (m/s)")
     return ap
 
 
@@ -91,7 +110,13 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _is_interface(spec: str) -> bool:
+    return spec == "sim" or ":" in spec
+
+
 def _run(args: argparse.Namespace) -> int:
+    if _is_interface(args.robot):
+        return _run_interface(args)
     robot = get_robot(args.robot)
     task_name = args.task or default_task(robot.name)
     if task_name not in list_tasks(robot.name):
@@ -99,9 +124,6 @@ def _run(args: argparse.Namespace) -> int:
     source = args.source or ("hand" if robot.kind == "hand" or args.hand_source else "keyboard")
     if args.hand_source and source != "hand":
         raise ValueError(f"--hand-source needs --source hand (got --source {source})")
-    if source == "hand" and robot.kind != "hand":
-        raise ValueError(f"--source hand drives a robot hand; robot {robot.name!r} has a gripper "
-                         f"(use --robot allegro, or --source keyboard)")
     if args.episodes is not None and args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
     if args.workers <= 0:
@@ -195,14 +217,119 @@ def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resu
     return 0
 
 
+def _run_interface(args: argparse.Namespace) -> int:
+    """Teleop of a robot behind the robot interface (a real arm, or the simulated workcell in its own process)."""
+    from dp3_toolkit.collect.robot_io import SafeRobot, SafetyLimits, open_robot
+    from dp3_toolkit.collect.robot_task import RobotTask
+    from dp3_toolkit.dataset.pointcloud import CropBox
+
+    kind, _, arg = args.robot.partition(":")
+    sim = kind == "sim"
+    source = args.source or ("hand" if args.hand_source else "keyboard")
+    if args.hand_source and source != "hand":
+        raise ValueError(f"--hand-source needs --source hand (got --source {source})")
+    if source == "scripted":
+        raise ValueError(f"--source scripted runs the simulated expert in process: use --robot "
+                         f"{arg or 'gripper'}, not --robot {args.robot}")
+    if args.episodes is not None and args.episodes <= 0:
+        raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    if not sim and args.camera == "sim":
+        raise ValueError(f"--robot {args.robot} is a real arm: it needs a real camera (--camera realsense[:SERIAL] "
+                         f"--calibration calib.json)")
+    if args.camera != "sim" and not args.calibration:
+        raise ValueError(f"--camera {args.camera} needs --calibration FILE (dp3-calibrate) to place its clouds in "
+                         f"the robot's base frame")
+    if not sim and args.workspace is None:
+        raise ValueError(f"--robot {args.robot}: give the box the TCP must stay in, --workspace XMIN YMIN ZMIN XMAX "
+                         f"YMAX ZMAX (m, robot base frame)")
+    if not args.max_speed > 0 or args.max_speed > 1.0:
+        raise ValueError(f"--max-speed must be in (0, 1] m/s, got {args.max_speed}")
+    out = Path(args.out or f"data/{args.task or (default_task(arg or 'gripper') if sim else 'real')}.zarr")
+    home = None
+    if out.exists():  # appending: keep the dataset's rotation reference, or its rotation vectors would mix frames
+        home = open_dataset(out).attrs.get("home_rotation")
+    if sim:
+        from dp3_toolkit.collect.robot_io.sim_process import ProcessSimRobot
+
+        robot_name = arg or "gripper"
+        task_name = args.task or default_task(robot_name)
+        make_task(task_name, robot_name, TaskConfig(render=False)).close()  # a bad task name: the precise error
+        cfg = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
+                         num_points=args.num_points, render=args.camera == "sim")
+        inner = ProcessSimRobot(robot_name, task_name, cfg, seed=args.seed or 0)
+        crop = CropBox(*map(tuple, inner.crop))
+    else:
+        robot_name, task_name = kind, args.task or "real"
+        inner = open_robot(args.robot)
+        box = args.crop or args.workspace
+        crop = CropBox(tuple(box[:3]), tuple(box[3:]))
+    try:
+        if source == "hand" and inner.tool_kind == "hand" and not sim:
+            raise ValueError("hand tracking of a real robot hand is not supported yet (no hand SDK adapter)")
+        workspace = (tuple(args.workspace[:3]), tuple(args.workspace[3:])) if args.workspace else (crop.low, crop.high)
+        safe = SafeRobot(inner, SafetyLimits(workspace=workspace, max_tcp_speed=args.max_speed,
+                                             period=1.0 / args.control_hz))
+        camera, extrinsics, cal = _interface_camera(args, inner, sim)
+        task = RobotTask(task_name, safe, camera, crop=crop, control_hz=args.control_hz, num_points=args.num_points,
+                         robot_name=robot_name, extrinsics=extrinsics,
+                         home_rotation=home if home is not None else (inner.home_rotation if sim else None),
+                         reset_scene=inner.reset if sim else None, detector=inner.is_success if sim else None,
+                         max_steps=inner.max_steps if sim else 600, rgb=args.rgb, camera_spec=args.camera,
+                         calibration=cal, calibration_path=args.calibration,
+                         extra_metadata=inner.task_metadata if sim else None)
+    except BaseException:
+        inner.close()
+        raise
+    try:
+        driver = _hand_driver(args, task) if source == "hand" else None
+        meta = dataset_metadata(task)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        writer = DatasetWriter.open_or_create(out, meta)
+        first_seed = args.seed if args.seed is not None else (
+            max([e.seed for e in open_dataset(out).episodes()], default=-1) + 1)
+        safe.start_watchdog()
+        log = None if args.no_mcap else McapLogger(mcap_path_for(out), meta)
+        try:
+            return _teleop(args, task, writer, log, first_seed, out, source, driver)
+        finally:
+            if log is not None:
+                log.close()
+    finally:
+        task.close()
+
+
+def _interface_camera(args, robot, sim: bool):
+    """The camera, how its frames are placed in the base frame, and the calibration (None for the sim camera)."""
+    if args.camera == "sim":
+        return robot.camera(), None, None
+    from dp3_toolkit.collect.calibration import Calibration
+    from dp3_toolkit.collect.camera_source import open_camera
+    from dp3_toolkit.collect.errors import CalibrationError
+
+    cal = Calibration.load(args.calibration)
+    fixed = cal.camera_to_base() if cal.setup == "eye_to_hand" else None
+    cam = open_camera(args.camera, fixed, tuple(f for f in args.camera_filters.split(",") if f))
+    first = cam.peek()
+    if first is None:
+        cam.close()
+        raise ValueError(f"camera {args.camera} delivered no frame")
+    h, w = first.depth.shape
+    if (w, h) != (cal.width, cal.height) or not np.allclose(first.intrinsics, cal.intrinsics, rtol=0.01, atol=0.5):
+        cam.close()
+        raise CalibrationError(f"calibration {args.calibration} was made for a {cal.width}×{cal.height} image with "
+                               f"fx {cal.intrinsics[0, 0]:.1f}; camera {args.camera} delivers {w}×{h} with fx "
+                               f"{first.intrinsics[0, 0]:.1f}: calibrate that stream (dp3-calibrate)")
+    return cam, (lambda state, frame: cal.camera_to_base(state.tcp_matrix)), cal
+
+
 def _hand_driver(args, task):
-    from dp3_toolkit.collect.hand_teleop import HandDriver
+    from dp3_toolkit.collect.hand_teleop import make_hand_driver
     from dp3_toolkit.retarget import RetargetConfig, RetargetError, open_source
 
     try:
         source = open_source(args.hand_source or "webcam:0")
         config = RetargetConfig(method=args.retarget, workspace_scale=args.workspace_scale)
-        return HandDriver(task, source, config)
+        return make_hand_driver(task, source, config)
     except RetargetError as exc:
         raise ValueError(f"--hand-source {args.hand_source or 'webcam:0'}: {exc}") from exc
 
@@ -211,15 +338,18 @@ def _teleop(args, task, writer, log, first_seed, out, source, driver=None) -> in
     from dp3_toolkit.collect.live import LiveCollector
     from dp3_toolkit.collect.terminal import TerminalKeys
 
+    from dp3_toolkit.collect.terminal import StatusLine
+
     recorded = driver is not None and not driver.live
     use_terminal = TerminalKeys.available()
+    status_line = StatusLine() if args.no_browser and use_terminal else None
     if args.no_browser and not use_terminal and not recorded:
         raise ValueError("keyboard teleop needs a terminal (stdin is not a TTY) or the browser view")
     terminal = TerminalKeys() if use_terminal else None
     collector = LiveCollector(task, writer, log, first_seed=first_seed, source=source,
                               keep_failures=args.keep_failures, max_episodes=args.episodes,
                               port=None if args.no_browser else args.port, host=args.host, terminal=terminal,
-                              driver=driver)
+                              driver=driver, status_line=status_line)
     if collector.server is not None:
         print(f"browser view: {collector.url}", flush=True)
     if recorded:
@@ -229,11 +359,15 @@ def _teleop(args, task, writer, log, first_seed, out, source, driver=None) -> in
         print(f"recording {task.name} with {task.robot.name} into {out} ({writer.n_episodes} episodes so far); "
               f"B start · Enter save · X discard · Z re-record · P reset · Esc quit"
               + (" · space clutch" if driver else ""), flush=True)
-    if terminal is not None:
-        with terminal:
+    try:
+        if terminal is not None:
+            with terminal:
+                status = collector.run()
+        else:
             status = collector.run()
-    else:
-        status = collector.run()
+    finally:
+        if status_line is not None:
+            status_line.close()
     if driver is not None:
         driver.close()
         print(f"retargeted {driver.frames_used} hand frames", flush=True)

@@ -1,10 +1,15 @@
-"""`HandDriver`: the hand-tracking source of ``dp3-collect`` — a human hand drives the arm and the Allegro hand.
+"""`HandDriver`: the hand-tracking source of ``dp3-collect`` — a human hand drives the arm and the Allegro hand;
+`GripperHandDriver`: the same for an arm with a parallel gripper (the wrist moves the TCP, the pinch sets the opening).
 
 Each control tick it feeds the retargeter (`retarget.Retargeter`, built on the task's own robot model) every source
 frame up to the tick's time — in source time for recorded sources (a landmark file or a video: deterministic and
 headless), as they arrive for live ones (webcam, Vision Pro: read on a background thread) — and turns the result
 into the task's absolute action: the TCP pose the retargeted arm reaches, and the hand's joint targets. Lost
 tracking holds the robot; the clutch (space) holds it while the operator repositions, and re-anchors on release.
+For a gripper there are no fingers to retarget: the wrist's motion since the clutch engaged moves the TCP (the
+retargeter's `WristMapper`, with its workspace scale), the robot's own controller solves the arm, and the
+thumb–index distance maps linearly onto the gripper's opening (closed below 2 cm, fully open above 7 cm).
+`make_hand_driver` picks the driver for the task's tool.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import numpy as np
 from dp3_toolkit.collect.errors import WorkcellError
 from dp3_toolkit.collect.tasks.base import Task
 from dp3_toolkit.retarget import HandFrame, HandSource, Retargeter, RetargetConfig
+from dp3_toolkit.retarget.arm import WristMapper
 
 
 class HandDriver:
@@ -110,3 +116,70 @@ class HandDriver:
 
     def close(self) -> None:
         self.source.close()
+
+
+class GripperHandDriver(HandDriver):
+    """Hand tracking for an arm with a parallel gripper: wrist → TCP target, pinch → opening."""
+
+    PINCH_CLOSED, PINCH_OPEN = 0.02, 0.07  # m between the thumb and index tips
+
+    def __init__(self, task, source: HandSource, config: RetargetConfig | None = None) -> None:
+        if task.robot.kind != "gripper" or len(task.tool_low) != 1:
+            raise WorkcellError(f"GripperHandDriver drives a one-value gripper; robot {task.robot.name!r} has a "
+                                f"{task.robot.kind} with {len(task.tool_low)} tool values")
+        self.task = task
+        self.source = source
+        self.config = config or RetargetConfig()
+        self.wrist = WristMapper(self.config)
+        self.live = bool(getattr(source, "live", False))
+        self.exhausted = False
+        self.engaged = True
+        self.tracked = False
+        self.frames_used = 0
+        self._frames = iter(source)
+        self._pending = None
+        self._queue = queue.Queue()
+        self._t = None
+        self._last = None
+        if self.live:
+            threading.Thread(target=self._read, daemon=True).start()
+        self.reset()
+
+    def reset(self) -> None:
+        self.wrist = WristMapper(self.config)
+        self.wrist.clutch(self.engaged)
+        pos, rot = self.task.tcp_pose()
+        self._last = (pos, rot, np.asarray(self.task.agent_pos()[6:7], float))
+
+    def clutch(self, engaged: bool | None = None) -> bool:
+        self.engaged = (not self.engaged) if engaged is None else bool(engaged)
+        self.wrist.clutch(self.engaged)
+        return self.engaged
+
+    def opening(self, landmarks: np.ndarray) -> np.ndarray:
+        """The gripper opening for a hand: linear in the thumb–index tip distance."""
+        d = float(np.linalg.norm(landmarks[4] - landmarks[8]))
+        a = np.clip((d - self.PINCH_CLOSED) / (self.PINCH_OPEN - self.PINCH_CLOSED), 0.0, 1.0)
+        return self.task.tool_low + a * (self.task.tool_high - self.task.tool_low)
+
+    def action(self) -> np.ndarray:
+        pos, rot, tool = self._last
+        for f in self._next_frames():
+            self.frames_used += 1
+            self.tracked = f.tracked
+            if not f.tracked:
+                self.wrist.release()
+                continue
+            pos, rot = self.wrist.target(f.wrist_pose, pos, rot)
+            if self.engaged:
+                tool = self.opening(np.asarray(f.landmarks, float))
+        self._last = (pos, rot, tool)
+        return self.task.pose_action(pos, rot, tool)
+
+
+def make_hand_driver(task, source: HandSource, config: RetargetConfig | None = None) -> HandDriver:
+    """The hand-tracking driver for the task's tool: retargeting onto a robot hand, or wrist and pinch for a
+    gripper."""
+    if task.robot.kind == "gripper":
+        return GripperHandDriver(task, source, config)
+    return HandDriver(task, source, config)

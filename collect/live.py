@@ -1,11 +1,13 @@
 """`LiveCollector`: interactive recording at a fixed control rate, driven from the terminal and the browser.
 
-Each control tick: drain key events (terminal reader, browser hotkeys and buttons) → integrate the teleop target →
-step the task with it → append the observation/action to the episode buffer while recording → refresh the browser
+Each control tick: drain key events (terminal reader, browser hotkeys and buttons) → (a robot on its own clock,
+`robot_task.RobotTask`: read its newest observation) → integrate the teleop target → step the task with it → append the observation/action to the episode buffer while recording → refresh the browser
 view (policy cloud, robot and objects, depth image, status). The episode lifecycle is start (B), save (Enter),
 discard (X), re-record the last saved one (Z), reset the scene with a new seed (P), quit (Esc). When the task's
 detector reports success during a recording, the episode is saved automatically and marked successful; a manual
-save of an unsuccessful episode is kept (marked failed) only with ``keep_failures``.
+save of an unsuccessful episode is kept (marked failed) only with ``keep_failures``; a task without a detector (a
+real robot) is judged by the operator: a manual save marks the episode successful. With a `terminal.StatusLine`
+(terminal-only mode) one line shows TCP, tool, recording state, frame count and the detector, redrawn in place.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ class LiveCollector:
         terminal=None,
         out=print,
         driver=None,
+        status_line=None,
     ) -> None:
         self.task = task
         self.writer = writer
@@ -70,6 +73,9 @@ class LiveCollector:
         self.terminal = terminal
         self.out = out
         self.driver = driver  # a HandDriver: hand tracking instead of the keyboard target
+        self.status_line = status_line  # a terminal.StatusLine: the one-line live status (terminal-only mode)
+        if status_line is not None:
+            self.out = status_line.print
         self.autostart = driver is not None and not driver.live  # recorded source: record it, start to end
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
         self.held = HeldKeys()
@@ -79,6 +85,7 @@ class LiveCollector:
         self.target: TeleopTarget | None = None
         self.server = None
         self.view = None
+        self.tcp_frame = None
         self.tick_times: list[float] = []
         self._lock = threading.Lock()
         self._reset_scene(first_seed)
@@ -152,6 +159,8 @@ class LiveCollector:
             st.message = "nothing to save: press B to start an episode"
             return
         st.recording = False
+        if not auto and not getattr(self.task, "has_detector", True):
+            st.success = True  # no success detector (a real robot): saving is the operator's verdict
         if not st.success and not self.keep_failures:
             st.message = f"episode {st.episode} failed the task's check: dropped (use --keep-failures to keep)"
             if self.log:
@@ -212,6 +221,8 @@ class LiveCollector:
             self.handle(name)
         if self.status.quit:
             return
+        if getattr(self.task, "realtime", False):  # a robot that moves on its own clock: observe it now
+            self.obs = self.task.observe()
         dt = 1.0 / self.task.config.control_hz
         if self.driver is not None:
             action = self.driver.action()
@@ -239,6 +250,27 @@ class LiveCollector:
             elif self.task.steps >= self.task.max_steps * 3:
                 self.status.message = "episode is long: save (Enter) or discard (X)"
         self._refresh()
+        if self.status_line is not None:
+            self.status_line.update(self.status_text())
+
+    def status_text(self) -> str:
+        """One line: TCP, tool, recording state, frame count and the success detector."""
+        st = self.status
+        pos, _ = self.task.tcp_pose()
+        tool = self.obs["agent_pos"][6:] if self.obs is not None else np.zeros(0)
+        tool_s = f"{tool[0] * 1e3:.0f} mm" if len(tool) == 1 else (f"{np.degrees(tool).mean():.0f}° mean" if len(tool)
+                                                                    else "none")
+        rec = f"REC ep {st.episode} · {st.length} frames" if st.recording else f"idle · {st.saved} saved"
+        if getattr(self.task, "has_detector", True):
+            det = "success: YES" if st.success else "success: not yet"
+        else:
+            det = "success: operator (Enter saves as success)"
+        hand = ""
+        if self.driver is not None:
+            hand = " · hand " + ("tracked" if self.driver.tracked else "LOST") + (
+                "" if self.driver.engaged else " (clutch released)")
+        return (f"{rec} · TCP {pos[0]:+.3f} {pos[1]:+.3f} {pos[2]:+.3f} m · tool {tool_s} · {det}{hand} · "
+                f"seed {st.seed}")
 
     def run(self) -> Status:
         period = 1.0 / self.task.config.control_hz
@@ -270,14 +302,18 @@ class LiveCollector:
             add_crop_box,
             depth_to_rgb,
             frame_workcell,
+            matrix_to_wxyz,
         )
 
-        self._depth_to_rgb = depth_to_rgb
+        self._depth_to_rgb, self._matrix_to_wxyz = depth_to_rgb, matrix_to_wxyz
         server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server = server
         self.url = f"http://{host}:{server.get_port()}"
         frame_workcell(server)
-        self.view = MujocoView(server, self.task.model, root="/scene")
+        if self.task.model is not None:
+            self.view = MujocoView(server, self.task.model, root="/scene")
+        else:  # a real robot: its TCP frame (the cloud shows the rest)
+            self.tcp_frame = server.scene.add_frame("/tcp", axes_length=0.08, axes_radius=0.004)
         self.cloud = CloudView(server, "/policy_cloud", z_range=(self.task.crop.low[2], self.task.crop.high[2]))
         add_crop_box(server, self.task.crop.low, self.task.crop.high)
         meta = self.task.metadata()["camera"]
@@ -327,6 +363,10 @@ class LiveCollector:
         self.success_md.content = "**task success: yes**" if st.success else "task success: not yet"
         if "point_cloud" in self.obs:
             self.cloud.update(self.obs["point_cloud"])
-        self.view.update(self.task.data)
+        if self.view is not None:
+            self.view.update(self.task.data)
+        else:
+            pos, rot = self.task.tcp_pose()
+            self.tcp_frame.position, self.tcp_frame.wxyz = tuple(pos), self._matrix_to_wxyz(rot)
         if "depth" in self.obs:
             self.depth_img.image = self._depth_to_rgb(self.obs["depth"])

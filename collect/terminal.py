@@ -1,4 +1,5 @@
-"""`TerminalKeys`: raw key reading from a terminal (works headless and over SSH; no display, no X).
+"""`TerminalKeys`: raw key reading from a terminal (works headless and over SSH; no display, no X); `StatusLine`:
+a one-line live status redrawn in place, with messages printed above it.
 
 Puts the terminal in cbreak mode without echo, reads whatever bytes are waiting (``select`` with no wait) and
 decodes them into key names: letters and digits, ``space``, ``enter``, ``esc``, ``ctrl-c``, the arrows (both
@@ -9,8 +10,10 @@ from __future__ import annotations
 
 import os
 import select
+import shutil
 import sys
 import termios
+import time
 import tty
 
 _ARROWS = {"A": "up", "B": "down", "C": "right", "D": "left"}
@@ -77,3 +80,34 @@ class TerminalKeys:
                 break
             data += chunk
         return decode(data)
+
+
+class StatusLine:
+    """A status line redrawn in place (carriage return, erase line) at most ``rate`` times a second; `print` puts a
+    message on its own line above it. Lines are cut to the terminal's width so they never wrap."""
+
+    def __init__(self, stream=None, rate: float = 5.0) -> None:
+        self.stream = stream or sys.stdout
+        self.min_interval = 1.0 / rate
+        self._text = ""
+        self._drawn = 0.0
+
+    def _width(self) -> int:
+        return max(20, shutil.get_terminal_size((120, 24)).columns - 1)
+
+    def update(self, text: str, force: bool = False) -> None:
+        now = time.monotonic()
+        self._text = text
+        if force or now - self._drawn >= self.min_interval:
+            self._drawn = now
+            self.stream.write("\r\x1b[2K" + text[: self._width()])
+            self.stream.flush()
+
+    def print(self, message: str) -> None:
+        self.stream.write("\r\x1b[2K" + message + "\r\n")
+        self.update(self._text, force=True)
+
+    def close(self) -> None:
+        """Leave the last status on screen and move below it."""
+        self.stream.write("\r\n")
+        self.stream.flush()

@@ -62,6 +62,7 @@ COMPATIBILITY_KEYS = (
     "point_cloud_processing",
     "camera",
     "action_mode",
+    "home_rotation",
 )
 
 

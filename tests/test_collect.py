@@ -213,7 +213,6 @@ def test_bad_input_gives_one_clear_error(tmp_path):
         assert r.returncode == 1, (args, r.stderr)
         assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     hand_cases = [
-        (["--robot", "gripper", "--source", "hand"], "drives a robot hand"),
         (["--robot", "allegro", "--hand-source", "kinect:0"], "unknown hand source 'kinect:0'"),
         (["--robot", "allegro", "--hand-source", f"file:{tmp_path / 'none.npz'}"], "does not exist"),
         (["--robot", "allegro", "--source", "scripted", "--hand-source", "webcam:0"], "needs --source hand"),
@@ -369,6 +368,21 @@ def test_hand_source_from_a_landmark_file_drives_the_allegro(tmp_path):
     # what gravity and the position servos allow)
     assert np.abs(a[-1, 6:] - poses[-1]).mean() < 0.1
     assert np.abs(st[-1, 6:] - poses[-1]).mean() < 0.2
+
+
+def test_hand_source_drives_a_gripper_wrist_to_tcp(tmp_path):
+    """A gripper follows the wrist (no finger retargeting) and records the gripper layout."""
+    _landmark_file(tmp_path / "hand.npz", frames=30)
+    out = tmp_path / "g.zarr"
+    r = run("--robot", "gripper", "--hand-source", f"file:{tmp_path / 'hand.npz'}", "--no-browser",
+            "--keep-failures", "--out", str(out), "--no-mcap", "--num-points", "256")
+    assert r.returncode == 0, r.stderr
+    assert "retargeted 30 hand frames" in r.stdout
+    ds = open_dataset(out)
+    assert ds.n_episodes == 1 and ds.episodes()[0].source == "hand"
+    a = ds.load(["action"])["action"]
+    assert a.shape[1] == 7
+    assert 0.02 < np.linalg.norm(a[-1, :3] - a[0, :3]) < 0.08  # the wrist moved 6 cm
 
 
 def test_hand_driver_live_path_clutch_and_browser_status(tmp_path):

@@ -39,6 +39,11 @@ class RobotInterface(ABC):
 
     name: str = "robot"
     tool_kind: str = "gripper"  # or "hand"
+    #: The tool's command range (gripper opening in m, or hand joints in rad); empty for an arm without a tool.
+    tool_low: np.ndarray = np.zeros(1)
+    tool_high: np.ndarray = np.array([0.08])
+    #: Names of the arm joints, in `RobotState.joint_pos` order, then of the tool's.
+    joint_names: tuple[str, ...] = ()
 
     @abstractmethod
     def state(self) -> RobotState:

@@ -15,6 +15,8 @@ from dp3_toolkit.collect.robot_io.convert import matrix_to_quat_xyzw, quat_xyzw_
 
 class FrankaRobot(RobotInterface):
     tool_kind = "gripper"
+    tool_low, tool_high = np.zeros(1), np.array([0.08])  # the Franka Hand's opening (m)
+    joint_names = (*(f"panda_joint{i}" for i in range(1, 8)), "gripper_opening")
 
     def __init__(self, host: str, dynamics: float = 0.15, gripper_speed: float = 0.05) -> None:
         try:

@@ -5,7 +5,7 @@ watchdog and an operator stop.
   (or turned more than ``max_rot_speed · period``) from the last commanded one is cut to that step — a jump in the
   policy's output becomes a bounded motion, not a lunge.
 - Joint targets move at most ``max_joint_step`` rad per command from the last commanded (or measured) ones.
-- Tool targets are clipped to ``tool_low``…``tool_high``.
+- Tool targets are clipped to ``tool_low``…``tool_high`` (default: the robot's own tool range).
 - The watchdog (`start_watchdog`) stops the robot when no command has arrived for ``watchdog`` seconds — a crashed
   or hung policy must not leave the arm moving — and latches: further commands are refused until `release`.
 - `emergency_stop` (the operator's key, in the terminal or the browser) stops and latches the same way.
@@ -60,6 +60,7 @@ class SafeRobot(RobotInterface):
         self.inner = inner
         self.limits = limits or SafetyLimits()
         self.name, self.tool_kind = inner.name, inner.tool_kind
+        self.tool_low, self.tool_high, self.joint_names = inner.tool_low, inner.tool_high, inner.joint_names
         self.events: Counter[str] = Counter()
         self.stopped_by: str | None = None
         self._last_command = time.monotonic()
@@ -122,8 +123,8 @@ class SafeRobot(RobotInterface):
         with self._lock:
             self._admit()
             t = np.atleast_1d(np.asarray(tool, float))
-            lo = -np.inf if self.limits.tool_low is None else np.asarray(self.limits.tool_low)
-            hi = np.inf if self.limits.tool_high is None else np.asarray(self.limits.tool_high)
+            lo = np.asarray(self.inner.tool_low if self.limits.tool_low is None else self.limits.tool_low, float)
+            hi = np.asarray(self.inner.tool_high if self.limits.tool_high is None else self.limits.tool_high, float)
             c = np.clip(t, lo, hi)
             if not np.array_equal(c, t):
                 self.events["tool"] += 1

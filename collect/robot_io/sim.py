@@ -46,6 +46,8 @@ class SimRobot(RobotInterface):
     def _setup(self, seed: int, realtime: bool) -> None:
         self.name = f"sim:{self.task.robot.name}"
         self.tool_kind = self.task.robot.kind
+        self.tool_low, self.tool_high = self.task.tool_low.copy(), self.task.tool_high.copy()
+        self.joint_names = (*self.task.robot.roles.arm_joints, *self.task.robot.roles.tool_joints)
         self.period = 1.0 / self.task.config.control_hz
         self._lock = threading.RLock()
         self.reset(seed)

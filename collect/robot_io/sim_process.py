@@ -28,8 +28,14 @@ def _serve(conn, robot: str, task: str | None, config, seed: int) -> None:
 
     sim = SimRobot(robot, task, seed=seed, config=config or TaskConfig(), realtime=True)
     camera = sim.camera() if sim.task.camera is not None else None
+    camera_info = camera.info if camera is not None else {}
     conn.send(("ready", {"name": sim.name, "tool_kind": sim.tool_kind, "period": sim.period,
-                         "max_steps": sim.task.max_steps, "home_rotation": sim.task.home_rotation}))
+                         "max_steps": sim.task.max_steps, "home_rotation": sim.task.home_rotation,
+                         "tool_low": sim.tool_low, "tool_high": sim.tool_high, "joint_names": sim.joint_names,
+                         "crop": sim.task.crop.as_list(),
+                         "camera_info": camera_info,
+                         "metadata": {k: v for k, v in sim.task.metadata().items()
+                                      if k in ("randomization", "mujoco_version")}}))
     while True:
         try:
             op, *args = conn.recv()
@@ -87,6 +93,11 @@ class ProcessSimRobot(RobotInterface):
         self.name, self.tool_kind = f"{info['name']} (process {self.process.pid})", info["tool_kind"]
         self.period, self.max_steps = info["period"], info["max_steps"]
         self.home_rotation = np.asarray(info["home_rotation"])
+        self.tool_low, self.tool_high = np.asarray(info["tool_low"]), np.asarray(info["tool_high"])
+        self.joint_names = tuple(info["joint_names"])
+        self.crop = info["crop"]  # the task's crop box, (low, high)
+        self._camera_info = {**info["camera_info"], "process": self.process.pid}
+        self.task_metadata = info["metadata"]  # the task's randomization and MuJoCo version, for datasets
 
     def _call(self, op: str, *args: Any) -> Any:
         with self._lock:
@@ -128,7 +139,7 @@ class ProcessSimRobot(RobotInterface):
         robot = self
 
         class _Remote(CameraSource):
-            info = {"kind": "mujoco-process"}
+            info = robot._camera_info  # the task camera's, as in process (kind "mujoco", its name)
 
             def _read(self) -> CameraFrame:
                 return CameraFrame(*robot._call("frame"))

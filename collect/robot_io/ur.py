@@ -14,6 +14,8 @@ from dp3_toolkit.collect.robot_io.convert import from_ur, to_ur
 
 class URRobot(RobotInterface):
     tool_kind = "gripper"
+    tool_low, tool_high = np.zeros(0), np.zeros(0)  # no gripper over RTDE: the state and action have no tool part
+    joint_names = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 
     def __init__(self, ip: str, period: float = 0.1, lookahead: float = 0.1, gain: float = 300.0) -> None:
         try:

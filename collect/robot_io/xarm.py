@@ -25,6 +25,7 @@ def check(result, what: str):
 
 class XArmRobot(RobotInterface):
     tool_kind = "gripper"
+    tool_low, tool_high = np.zeros(1), np.array([850 / XARM_GRIPPER_PULSES_PER_M])  # 0…850 pulses = 0…85 mm
 
     def __init__(self, ip: str, n_joints: int | None = None) -> None:
         try:
@@ -42,7 +43,8 @@ class XArmRobot(RobotInterface):
         check(self.arm.set_mode(1), "set_mode(1) (servo)")
         check(self.arm.set_state(0), "set_state(0)")
         check(self.arm.set_gripper_enable(True), "set_gripper_enable")
-        self.n_joints = n_joints
+        self.n_joints = n_joints or int(getattr(self.arm, "axis", 7) or 7)  # the SDK reports 7 angles for any arm
+        self.joint_names = (*(f"joint{i}" for i in range(1, self.n_joints + 1)), "gripper_opening")
 
     def state(self) -> RobotState:
         pos, rot = from_xarm_aa(check(self.arm.get_position_aa(is_radian=True), "get_position_aa"))

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
-from dp3_toolkit.collect.camera_source import CameraSource, frame_points as _frame_points
+from dp3_toolkit.collect.camera_source import CameraSource, camera_metadata, frame_points as _frame_points
 from dp3_toolkit.collect.errors import CalibrationError, CameraSourceError, UnknownTaskError, WorkcellError
 from dp3_toolkit.collect.ik import ArmIK
 from dp3_toolkit.dataset.pointcloud import PROCESSING_KEY, CropBox, PointCloudConfig, PointCloudProcessor
@@ -400,21 +400,7 @@ class Task(ABC):
             cam["intrinsics"] = self.camera.intrinsics.tolist()
             cam["extrinsics"] = self.camera.extrinsics(self.data).tolist()
         if self.external is not None:
-            first = self.external.peek() or self.external.read()
-            cal = self.calibration
-            info = self.external.info
-            serial = info.get("serial_number") or info.get("serial")
-            cam = {"name": f"{info.get('kind', 'camera')}:{serial}" if serial else info.get("kind", "camera"),
-                   "source": {**info, "spec": self.config.camera_source},
-                   "width": int(first.depth.shape[1]) if first is not None else cal.width,
-                   "height": int(first.depth.shape[0]) if first is not None else cal.height,
-                   "intrinsics": (first.intrinsics if first is not None else cal.intrinsics).tolist(),
-                   "calibration": {"path": str(self.config.calibration), "setup": cal.setup, "date": cal.date,
-                                   "residuals": cal.residuals, "n_poses": cal.n_poses}}
-            if cal.setup == "eye_to_hand":
-                cam["extrinsics"] = cal.camera_to_base().tolist()
-            else:
-                cam["T_flange_camera"] = cal.T.tolist()
+            cam = camera_metadata(self.external, self.config.camera_source, self.calibration, self.config.calibration)
         joint_names = [*self.robot.roles.arm_joints, *self.robot.roles.tool_joints]
         return {
             "task": self.name,
