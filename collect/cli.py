@@ -264,8 +264,9 @@ def _run_interface(args: argparse.Namespace) -> int:
         box = args.crop or args.workspace
         crop = CropBox(tuple(box[:3]), tuple(box[3:]))
     try:
-        if source == "hand" and inner.tool_kind == "hand" and not sim:
-            raise ValueError("hand tracking of a real robot hand is not supported yet (no hand SDK adapter)")
+        if source == "hand" and inner.tool_kind == "hand":
+            raise ValueError(f"hand tracking through the robot interface drives a gripper; for the Allegro hand use "
+                             f"the in-process task (--robot {arg or 'allegro'}); a real hand needs an SDK adapter")
         workspace = (tuple(args.workspace[:3]), tuple(args.workspace[3:])) if args.workspace else (crop.low, crop.high)
         safe = SafeRobot(inner, SafetyLimits(workspace=workspace, max_tcp_speed=args.max_speed,
                                              period=1.0 / args.control_hz))

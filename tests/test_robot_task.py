@@ -222,6 +222,7 @@ def test_interface_refusals_change_nothing(tmp_path):
         (["--robot", "franka:127.0.0.1", "--camera", "realsense", "--calibration", str(calib), "--workspace",
           "0.3", "-0.3", "0.0", "0.7", "0.3", "0.5"], "cannot reach the Franka at 127.0.0.1"),
         (["--robot", "sim:gripper", "--max-speed", "3"], "--max-speed must be in (0, 1]"),
+        (["--robot", "sim:allegro", "--hand-source", "webcam:0"], "for the Allegro hand use the in-process task"),
     ]
     for args, msg in cases:
         r = run(*args, "--no-browser", "--out", str(tmp_path / "x.zarr"))
