@@ -317,7 +317,7 @@ class LiveCollector:
         self.cloud = CloudView(server, "/policy_cloud", z_range=(self.task.crop.low[2], self.task.crop.high[2]))
         add_crop_box(server, self.task.crop.low, self.task.crop.high)
         meta = self.task.metadata()["camera"]
-        if "intrinsics" in meta:
+        if "intrinsics" in meta and "extrinsics" in meta:  # (an eye-in-hand camera moves: no fixed frustum)
             add_camera_frustum(server, meta["intrinsics"], meta["extrinsics"], meta["width"], meta["height"])
         gui = server.gui
         self.status_md = gui.add_markdown("")

@@ -132,6 +132,22 @@ def test_without_a_detector_saving_is_the_operators_verdict(tmp_path, process_ro
     assert np.linalg.norm(task.safe.state().tcp_position - start) < 0.005  # back at the start pose after saving
 
 
+def test_browser_view_of_a_robot_without_a_scene_model(tmp_path, process_robot):
+    """A real robot has no MuJoCo scene to draw: the browser shows its TCP frame and the cloud."""
+    task = _task(process_robot)
+    lc = LiveCollector(task, DatasetWriter.create(tmp_path / "b.zarr", dataset_metadata(task)), None, first_seed=6,
+                       port=0, out=lambda _m: None)
+    try:
+        assert lc.view is None and lc.tcp_frame is not None
+        lc.key("u", nudge=True)
+        _run_ticks(lc, 4)
+        pos, _ = task.tcp_pose()
+        np.testing.assert_allclose(lc.tcp_frame.position, pos, atol=1e-6)
+        assert "lift" in lc.status_md.content and "idle" in lc.status_md.content
+    finally:
+        lc.server.stop()
+
+
 def test_gripper_hand_tracking_moves_the_tcp_and_pinch_sets_the_opening(process_robot):
     from dp3_toolkit.collect.hand_teleop import GripperHandDriver
     from dp3_toolkit.retarget import HandFrame, HandSource, RetargetConfig
