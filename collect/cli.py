@@ -7,8 +7,8 @@ Examples::
     dp3-collect --robot allegro --task drill --source scripted --workers 2
     dp3-collect --robot allegro --hand-source webcam:0                   # hand tracking, browser view
     dp3-collect --robot allegro --hand-source video:hand.mp4 --no-browser --keep-failures   # headless replay
-    dp3-collect --robot franka:172.16.0.2 --camera realsense --calibration calib.json \
-        --workspace 0.3 -0.3 0.02 0.75 0.3 0.5 --task pick_cube --no-browser   # a real arm, over SSH
+    dp3-collect --robot franka:172.16.0.2 --camera realsense --calibration calib.json --no-browser
+                --workspace 0.3 -0.3 0.02 0.75 0.3 0.5 --task pick_cube   # a real arm, over SSH
     dp3-collect --robot sim:gripper --no-browser      # the workcell in its own real-time process, as a real arm
 
 ``--robot gripper|allegro`` is the simulated task in this process. ``--robot sim[:ROBOT]``, ``franka:HOST``,
