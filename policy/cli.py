@@ -128,6 +128,8 @@ def eval_main(argv: list[str] | None = None) -> int:
                          "chunks) to browse with dp3-view")
     ap.add_argument("--json", help="also write the results as JSON")
     ap.add_argument("--export-onnx", help="write the denoiser as ONNX and exit")
+    ap.add_argument("--inference-steps", type=int,
+                    help="DDIM steps per plan (default: the checkpoint's, 10); fewer plan faster — measure success")
     args = ap.parse_args(argv)
     try:
         if args.export_onnx:
@@ -140,7 +142,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         from dp3_toolkit.policy.evaluate import evaluate_checkpoint
 
         r = evaluate_checkpoint(args.checkpoint, args.episodes, args.seed, args.workers, args.device, args.video,
-                                args.record)
+                                args.record, inference_steps=args.inference_steps)
     except (PolicyError, DatasetError, ValueError) as exc:
         print(f"dp3-eval: error: {exc}", file=sys.stderr)
         return 1

@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 import warnings
 from collections import deque
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -52,10 +53,19 @@ class Policy:
         self.period = 1.0 / float(hz) if hz else None
 
     @classmethod
-    def load(cls, path: str | os.PathLike, device: str = "auto", use_ema: bool = True) -> Policy:
+    def load(cls, path: str | os.PathLike, device: str = "auto", use_ema: bool = True,
+             inference_steps: int | None = None) -> Policy:
+        """A checkpoint ready to act. ``inference_steps`` overrides the DDIM steps per plan the checkpoint was
+        trained to use (fewer: a faster plan, to be checked for success with ``dp3-eval --inference-steps``)."""
         dev = resolve_device(device)
         ckpt = load_checkpoint(path, dev)
-        net = DP3Policy(PolicyConfig(**ckpt["policy_config"])).to(dev)
+        cfg = PolicyConfig(**ckpt["policy_config"])
+        if inference_steps is not None:
+            if not 1 <= inference_steps <= cfg.num_train_timesteps:
+                raise DeploymentError(f"inference_steps must be in 1…{cfg.num_train_timesteps} (the training "
+                                      f"noise schedule's steps), got {inference_steps}")
+            cfg = replace(cfg, num_inference_steps=int(inference_steps))
+        net = DP3Policy(cfg).to(dev)
         net.load_state_dict(ckpt["ema"]["model"] if use_ema else ckpt["model"])
         meta = {k: ckpt.get(k) for k in ("dataset", "fingerprint", "layout", "step", "epoch", PROCESSING_KEY,
                                           *DATASET_META_KEYS)}

@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --record: keep a rollout that the robot or camera cut short (marked failed)")
     ap.add_argument("--record", metavar="OUT.zarr", help="write every rollout as an episode of a new dataset")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--inference-steps", type=int,
+                    help="DDIM steps per plan (default: the checkpoint's); fewer plan faster — check with dp3-eval "
+                         "--inference-steps first")
     ap.add_argument("--max-speed", type=float, default=0.25, help="real robots: TCP speed limit (m/s)")
     ap.add_argument("--workspace", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                     help="real robots: the TCP box (m, base frame; default: the dataset's crop box)")
@@ -74,7 +77,7 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
     if args.record and Path(args.record).exists():
         raise DatasetError(f"{args.record} already exists; --record writes a new dataset, choose another path")
-    policy = Policy.load(args.checkpoint, device=args.device)
+    policy = Policy.load(args.checkpoint, device=args.device, inference_steps=args.inference_steps)
     meta = policy.meta
     sim = args.robot.split(":")[0] == "sim"
     task = None

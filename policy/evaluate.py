@@ -126,14 +126,14 @@ def _run(policy: Policy, task, seeds: list[int], record: bool) -> list[tuple]:
 
 
 def _worker(args) -> list[tuple]:
-    path, device, seeds, record = args
+    path, device, seeds, record, inference_steps = args
     from dp3_toolkit.collect._gl import choose_gl_backend
 
     choose_gl_backend()
     import torch
 
     torch.set_num_threads(1)
-    policy = Policy.load(path, device=device)
+    policy = Policy.load(path, device=device, inference_steps=inference_steps)
     task = make_eval_task(policy.meta)
     try:
         return _run(policy, task, seeds, record)
@@ -143,7 +143,7 @@ def _worker(args) -> list[tuple]:
 
 def evaluate_checkpoint(
     path: str | Path, episodes: int = 20, seed: int = 0, workers: int = 1, device: str = "auto",
-    video: str | None = None, record: str | None = None,
+    video: str | None = None, record: str | None = None, inference_steps: int | None = None,
 ) -> dict[str, Any]:
     """Roll the checkpoint out on scenes ``seed … seed + episodes − 1``; optionally write a video of the first one
     and record every rollout into a new dataset at ``record``."""
@@ -153,7 +153,7 @@ def evaluate_checkpoint(
 
     if record and Path(record).exists():
         raise DatasetError(f"{record} already exists; --record writes a new dataset, choose another path")
-    policy = Policy.load(path, device=device)
+    policy = Policy.load(path, device=device, inference_steps=inference_steps)
     task = make_eval_task(policy.meta, render_rgb=False)
     check_task(policy, task)
     seeds = list(range(seed, seed + episodes))
@@ -162,7 +162,7 @@ def evaluate_checkpoint(
     else:
         chunks = [seeds[i::workers] for i in range(workers)]
         with mp.get_context("spawn").Pool(workers) as pool:
-            parts = pool.map(_worker, [(str(path), device, c, bool(record)) for c in chunks if c])
+            parts = pool.map(_worker, [(str(path), device, c, bool(record), inference_steps) for c in chunks if c])
         results = sorted((r for part in parts for r in part), key=lambda r: r[0])
     if record:
         meta = {**dataset_metadata(task), "recorded_by": "dp3-eval", "checkpoint": str(path),
@@ -179,7 +179,8 @@ def evaluate_checkpoint(
     return {"checkpoint": str(path), "task": policy.meta.get("task"), "robot": policy.meta.get("robot"),
             "episodes": len(results), "successes": ok, "success_rate": ok / max(1, len(results)),
             "ci95": [lo, hi], "per_episode": [{"seed": r[0], "success": bool(r[1]), "steps": r[2]} for r in results],
-            "step": policy.meta.get("step"), "record": record}
+            "step": policy.meta.get("step"), "record": record,
+            "inference_steps": policy.config.num_inference_steps}
 
 
 def _write_video(policy: Policy, seed: int, out: str) -> None:

@@ -146,3 +146,28 @@ def test_eval_refuses_a_task_that_processes_clouds_differently(run):
     with pytest.raises(DeploymentError, match="processes clouds as"):
         check_task(policy, task)
     task.close()
+
+
+def test_inference_steps_override_at_load_and_in_dp3_eval(run):
+    """Fewer DDIM steps per plan (a latency lever): the network samples with them, the same noise gives another
+    plan, and an impossible count is refused with the valid range."""
+    import subprocess
+
+    data, ckpt = run
+    ds = open_dataset(data)
+    ep = ds.episode(0)
+    obs = {"point_cloud": ep["point_cloud"][0], "agent_pos": ep["state"][0]}
+    plans = {}
+    for steps in (None, 3):
+        policy = Policy.load(ckpt, device="cpu", inference_steps=steps)
+        assert policy.config.num_inference_steps == (steps or 10)
+        policy.reset()
+        policy.seed(0)
+        policy.observe(obs)
+        plans[steps] = policy.plan()
+    assert plans[None].shape == plans[3].shape and not np.allclose(plans[None], plans[3])
+    with pytest.raises(DeploymentError, match="inference_steps must be in 1…100"):
+        Policy.load(ckpt, device="cpu", inference_steps=0)
+    r = subprocess.run([str(BIN / "dp3-eval"), str(ckpt), "--episodes", "1", "--inference-steps", "500"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "inference_steps must be in 1…100" in r.stderr and "Traceback" not in r.stderr
