@@ -1,6 +1,6 @@
 """Deploy-loop latency and control rate: Simple DP3 at 512 and 1024 points driving the real-time simulated robot.
 
-Run: python bench/deploy_loop.py [--steps 100] [--threads N] [--process]
+Run: python bench/deploy_loop.py [--steps 100] [--threads N] [--process] [--inference-steps K]
 For each point count: 2 scripted lift demos, a 3-step training run (the network's cost does not depend on its
 weights), then `RobotRunner` at the dataset's 10 Hz against `SimRobot(realtime=True)` — the workcell ticking on the
 wall clock in its own thread, as a controller does; with ``--process`` in its own process, `ProcessSimRobot`, as
@@ -100,6 +100,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--process", action="store_true", help="the simulated robot in its own process")
+    ap.add_argument("--inference-steps", type=int, help="DDIM steps per plan (default: the checkpoint's, 10)")
     args = ap.parse_args()
     if args.threads:
         import torch
@@ -110,7 +111,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for points in (512, 1024):
-            policy = Policy.load(checkpoint(Path(tmp), points), device="cpu")
+            policy = Policy.load(checkpoint(Path(tmp), points), device="cpu", inference_steps=args.inference_steps)
             alone = [plan_alone(policy, gap) for gap in (0.0, 0.1, 0.3)]
             print(f"<!-- {points} points: Policy.plan alone {alone[0]:.1f} ms back to back, {alone[1]:.1f} ms 0.1 s "
                   f"apart, {alone[2]:.1f} ms 0.3 s apart -->", flush=True)
