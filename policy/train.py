@@ -31,6 +31,7 @@ import torch
 import torch.distributed as dist
 
 from dp3_toolkit.dataset.store import Dataset, open_dataset
+from dp3_toolkit.policy.allocator import retain_freed_memory
 from dp3_toolkit.policy.checkpoint import (
     CHECKPOINT_FORMAT,
     dataset_layout,
@@ -185,6 +186,8 @@ class Trainer:
     def __init__(self, dataset_path: str, run_dir: str | os.PathLike, policy_config: dict[str, Any] | None,
                  cfg: TrainConfig, resume: bool) -> None:
         self.rank, self.world, self.device = _distributed(cfg)
+        if self.device.type == "cpu":  # CPU steps otherwise re-fault their activations' pages every step
+            retain_freed_memory()
         self.run_dir = Path(run_dir)
         self.ckpt_path = self.run_dir / "latest.pt"
         ds = open_dataset(dataset_path)
