@@ -59,10 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-browser", action="store_true", help="teleop from the terminal only")
     ap.add_argument("--workers", type=int, default=1, help="scripted: parallel worker processes")
     ap.add_argument("--keep-failures", action="store_true", help="also keep episodes the task's detector failed")
-    ap.add_argument("--scenes", choices=("cover", "sequential"), default="cover",
+    ap.add_argument("--scenes", choices=("cover", "spread", "sequential"), default="cover",
                     help="scripted: which scene seeds to record — 'cover' (default): the seeds (from a pool of 20 "
                          "per episode, starting at --seed) whose placements spread most evenly over the task's "
-                         "randomization; 'sequential': consecutive seeds from --seed")
+                         "randomization; 'spread': as evenly, and also out to both ends of every randomization range "
+                         "(a Latin hypercube from the same pool); 'sequential': consecutive seeds from --seed")
     ap.add_argument("--scripted-until", choices=("done", "success"), default="done",
                     help="scripted: end each demonstration when the expert has finished its motion ('done', the "
                          "default), or at the instant the task's success detector fires ('success'; a policy "
@@ -186,11 +187,11 @@ def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resu
     bar = tqdm(total=n, desc=f"{task_name} ({robot})", unit="ep", disable=None)
     log_task = make_task(task_name, robot, TaskConfig(render=False)) if log else None
     t_log = 0.0
-    if args.scenes == "cover":
-        from dp3_toolkit.collect.scripted import covering_seeds
+    if args.scenes in ("cover", "spread"):
+        from dp3_toolkit.collect.scripted import covering_seeds, spread_seeds
 
         probe = make_task(task_name, robot, TaskConfig(render=False))
-        seeds = covering_seeds(probe, first_seed, n)
+        seeds = (covering_seeds if args.scenes == "cover" else spread_seeds)(probe, first_seed, n)
         probe.close()
     else:
         seeds = range(first_seed, first_seed + max(n * 3, n + 10))

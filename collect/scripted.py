@@ -1,9 +1,10 @@
 """Headless collection from a task's scripted expert, optionally in parallel worker processes.
 
-Episodes use the scene seeds in the order given — consecutive seeds, or `covering_seeds`, which spreads the
-demonstrations over the task's randomization. Workers run episodes; the parent process is the only writer and
-appends results in that order, so the dataset is the same whatever the number of workers. Failed episodes are
-skipped (and the next seeds tried) unless failures are kept.
+Episodes use the scene seeds in the order given — consecutive seeds, `covering_seeds`, which spreads the
+demonstrations over the task's randomization, or `spread_seeds`, which also reaches the ends of every range.
+Workers run episodes; the parent process is the only writer and appends results in that order, so the dataset is
+the same whatever the number of workers. Failed episodes are skipped (and the next seeds tried) unless failures
+are kept.
 
 Noise injection (``noise`` metres, DART-style): the robot executes the expert's action plus a smooth random offset
 of the TCP position (an AR(1) process with standard deviation ``noise`` and correlation 0.7 per step, drawn from the
@@ -112,6 +113,43 @@ def covering_seeds(task, first_seed: int, n: int, pool: int | None = None, itera
         chosen = moved
     rest = sorted(set(range(pool)) - set(chosen), key=lambda k: d[k, chosen].min())
     return [seeds[k] for k in chosen + rest]
+
+
+def spread_seeds(task, first_seed: int, n: int, pool: int | None = None, rounds: int = 100) -> list[int]:
+    """Scene seeds ordered so that the first ``n`` cover the task's randomization up to the edges of every range.
+
+    The k-medoids of `covering_seeds` sit near the middle of the scenes they stand for, so each range's ends can be
+    left without a demonstration nearer than ~0.2 of its width, where a policy must extrapolate. Here the chosen
+    scenes also form, as nearly as the pool allows, a Latin hypercube: sorted along any one range, the i-th lies
+    near the centre of the i-th of ``n`` equal strata, so both ends of every range lie within about 1/(2n) of a
+    demonstration. The first ``n`` minimise (mean distance from a pool scene to its nearest chosen one) + (the
+    largest distance of a range's sorted values from their strata centres, summed over the ranges), by best
+    single swaps from the k-medoids;
+    the other candidates follow as in `covering_seeds`.
+    """
+    pool = pool or 20 * n
+    seeds = list(range(first_seed, first_seed + pool))
+    feats = np.array([task.scene_vector(s) for s in seeds])
+    d = np.linalg.norm(feats[:, None] - feats[None], axis=2)
+    k = min(n, pool)
+    strata = (np.arange(k) + 0.5) / k
+
+    def cost(sel: Sequence[int]) -> float:
+        idx = list(sel)
+        return float(d[:, idx].min(1).mean() + np.abs(np.sort(feats[idx], axis=0) - strata[:, None]).max(0).sum())
+
+    index = {s: i for i, s in enumerate(seeds)}
+    chosen = [index[s] for s in covering_seeds(task, first_seed, n, pool)[:k]]
+    best = cost(chosen)
+    for _ in range(rounds):
+        trial = min(((cost(chosen[:i] + [c] + chosen[i + 1:]), i, c) for i in range(k) for c in range(pool)
+                     if c not in chosen), default=None)
+        if trial is None or trial[0] >= best - 1e-12:
+            break
+        best, i, c = trial
+        chosen[i] = c
+    rest = sorted(set(range(pool)) - set(chosen), key=lambda j: d[j, chosen].min())
+    return [seeds[j] for j in chosen + rest]
 
 
 def scripted_episodes(

@@ -147,6 +147,36 @@ def test_covering_scenes_spread_over_the_randomization(tmp_path):
     lift.close()
 
 
+def test_spread_scenes_reach_the_ends_of_every_range(tmp_path):
+    """--scenes spread: the chosen placements reach within 0.15 of both ends of every randomization range (the
+    k-medoids of --scenes cover leave 0.18–0.25 uncovered on these pools) and cover new scenes almost as closely;
+    the dataset records those seeds."""
+    from dp3_toolkit.collect.scripted import covering_seeds, spread_seeds
+    from dp3_toolkit.collect.tasks import make_task
+    from dp3_toolkit.collect.tasks.base import TaskConfig
+
+    for name, robot in (("lift", "gripper"), ("pour", "gripper")):
+        task = make_task(name, robot, TaskConfig(render=False))
+        new = np.array([task.scene_vector(s) for s in range(5000, 5400)])
+        for base in (0, 200000):
+            order = spread_seeds(task, base, 10)
+            assert sorted(order) == list(range(base, base + 200))
+            got = {}
+            for how, seeds in (("cover", covering_seeds(task, base, 10)[:10]), ("spread", order[:10])):
+                f = np.array([task.scene_vector(s) for s in seeds])
+                got[how] = (np.maximum(f.min(0), 1 - f.max(0)).max(),  # the widest uncovered end of any range
+                            np.linalg.norm(new[:, None] - f[None], axis=2).min(1).mean())
+            assert got["spread"][0] <= 0.15 < got["cover"][0], (name, base, got)
+            assert got["spread"][1] < 1.15 * got["cover"][1], (name, base, got)
+        task.close()
+    out = tmp_path / "spread.zarr"
+    r = run("--source", "scripted", "--episodes", "2", "--scenes", "spread", "--out", str(out), "--no-mcap")
+    assert r.returncode == 0, r.stderr
+    lift = make_task("lift", "gripper", TaskConfig(render=False))
+    assert [e.seed for e in open_dataset(out).episodes()] == spread_seeds(lift, 0, 2)[:2]
+    lift.close()
+
+
 def test_resume_with_another_robot_or_task_is_refused(tmp_path):
     out = tmp_path / "lift.zarr"
     assert run("--source", "scripted", "--episodes", "1", "--out", str(out), "--no-mcap").returncode == 0
