@@ -87,6 +87,33 @@ def _worker(task_name: str, robot: str, config: TaskConfig, seeds: mp.Queue, res
     task.close()
 
 
+def _scene_pool(task, first_seed: int, n: int, pool: int | None) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """The candidate seeds, their scene vectors and the pairwise distances between those."""
+    seeds = list(range(first_seed, first_seed + (pool or 20 * n)))
+    feats = np.array([task.scene_vector(s) for s in seeds])
+    return seeds, feats, np.linalg.norm(feats[:, None] - feats[None], axis=2)
+
+
+def _k_medoids(d: np.ndarray, n: int, iterations: int) -> list[int]:
+    chosen = [int(np.argmin(d.sum(1)))]  # the most central scene
+    while len(chosen) < min(n, len(d)):
+        chosen.append(int(np.argmax(d[:, chosen].min(1))))
+    for _ in range(iterations):  # k-medoids: each chosen scene moves to the medoid of the scenes nearest to it
+        near = np.argmin(d[:, chosen], axis=1)
+        moved = [int(np.flatnonzero(near == c)[np.argmin(d[np.ix_(near == c, near == c)].sum(1))])
+                 for c in range(len(chosen))]
+        if moved == chosen:
+            break
+        chosen = moved
+    return chosen
+
+
+def _in_order(seeds: list[int], chosen: list[int], d: np.ndarray) -> list[int]:
+    """The chosen seeds, then the others nearest to a chosen one first."""
+    rest = sorted(set(range(len(seeds))) - set(chosen), key=lambda k: d[k, chosen].min())
+    return [seeds[k] for k in chosen + rest]
+
+
 def covering_seeds(task, first_seed: int, n: int, pool: int | None = None, iterations: int = 50) -> list[int]:
     """Scene seeds ordered so that the first ``n`` spread over the task's randomization as evenly as possible.
 
@@ -97,22 +124,8 @@ def covering_seeds(task, first_seed: int, n: int, pool: int | None = None, itera
     part of the range without a nearby demonstration, and a policy extrapolates there. The other candidates
     follow, nearest to the chosen ones first, so an expert failure falls back to a seed that covers the same part.
     """
-    pool = pool or 20 * n
-    seeds = list(range(first_seed, first_seed + pool))
-    feats = np.array([task.scene_vector(s) for s in seeds])
-    d = np.linalg.norm(feats[:, None] - feats[None], axis=2)
-    chosen = [int(np.argmin(d.sum(1)))]  # the most central scene
-    while len(chosen) < min(n, pool):
-        chosen.append(int(np.argmax(d[:, chosen].min(1))))
-    for _ in range(iterations):  # k-medoids: each chosen scene moves to the medoid of the scenes nearest to it
-        near = np.argmin(d[:, chosen], axis=1)
-        moved = [int(np.flatnonzero(near == c)[np.argmin(d[np.ix_(near == c, near == c)].sum(1))])
-                 for c in range(len(chosen))]
-        if moved == chosen:
-            break
-        chosen = moved
-    rest = sorted(set(range(pool)) - set(chosen), key=lambda k: d[k, chosen].min())
-    return [seeds[k] for k in chosen + rest]
+    seeds, _, d = _scene_pool(task, first_seed, n, pool)
+    return _in_order(seeds, _k_medoids(d, n, iterations), d)
 
 
 def spread_seeds(task, first_seed: int, n: int, pool: int | None = None, rounds: int = 100) -> list[int]:
@@ -124,32 +137,25 @@ def spread_seeds(task, first_seed: int, n: int, pool: int | None = None, rounds:
     near the centre of the i-th of ``n`` equal strata, so both ends of every range lie within about 1/(2n) of a
     demonstration. The first ``n`` minimise (mean distance from a pool scene to its nearest chosen one) + (the
     largest distance of a range's sorted values from their strata centres, summed over the ranges), by best
-    single swaps from the k-medoids;
-    the other candidates follow as in `covering_seeds`.
+    single swaps from the k-medoids; the other candidates follow as in `covering_seeds`.
     """
-    pool = pool or 20 * n
-    seeds = list(range(first_seed, first_seed + pool))
-    feats = np.array([task.scene_vector(s) for s in seeds])
-    d = np.linalg.norm(feats[:, None] - feats[None], axis=2)
-    k = min(n, pool)
+    seeds, feats, d = _scene_pool(task, first_seed, n, pool)
+    k = min(n, len(seeds))
     strata = (np.arange(k) + 0.5) / k
 
-    def cost(sel: Sequence[int]) -> float:
-        idx = list(sel)
+    def cost(idx: list[int]) -> float:
         return float(d[:, idx].min(1).mean() + np.abs(np.sort(feats[idx], axis=0) - strata[:, None]).max(0).sum())
 
-    index = {s: i for i, s in enumerate(seeds)}
-    chosen = [index[s] for s in covering_seeds(task, first_seed, n, pool)[:k]]
+    chosen = _k_medoids(d, n, 50)
     best = cost(chosen)
     for _ in range(rounds):
-        trial = min(((cost(chosen[:i] + [c] + chosen[i + 1:]), i, c) for i in range(k) for c in range(pool)
+        trial = min(((cost(chosen[:i] + [c] + chosen[i + 1:]), i, c) for i in range(k) for c in range(len(seeds))
                      if c not in chosen), default=None)
         if trial is None or trial[0] >= best - 1e-12:
             break
         best, i, c = trial
         chosen[i] = c
-    rest = sorted(set(range(pool)) - set(chosen), key=lambda j: d[j, chosen].min())
-    return [seeds[j] for j in chosen + rest]
+    return _in_order(seeds, chosen, d)
 
 
 def scripted_episodes(
