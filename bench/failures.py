@@ -6,7 +6,8 @@ Each recorded rollout is replayed in its task from the recorded scene seed with 
 deterministic: the replayed robot state is checked against the recorded one), which gives back what the recording
 does not hold — where the objects were. Each failed episode is then put in one category:
 
-- ``missed grasp`` — the object never rose 1 cm; the line gives where the tool was, relative to the object, when
+- ``missed grasp`` — the object never rose 1 cm; the line gives where the tool was, relative to the object (for the
+  Allegro tasks: relative to the palm position where the scripted expert closes the hand in that scene), when
   it closed (its largest closing step within 10 cm of the object, or how near it came if it never closed there),
   and how open it stayed (a gripper stopped wide of the cube's width means a yaw error);
 - ``dropped`` — the object rose at least 3 cm, then fell back below 1 cm;
@@ -32,11 +33,24 @@ from dp3_toolkit.dataset.store import open_dataset
 OBJECT = {"lift": "cube", "hand_lift": "can", "drill": "drill", "pour": "bowl"}
 
 
+def expert_grasp(task) -> np.ndarray | None:
+    """Where the scripted expert puts the palm to close the Allegro hand in this scene (None for the gripper)."""
+    from dp3_toolkit.collect.tasks.drill import BARREL_Z, GRASP_Y
+    from dp3_toolkit.collect.tasks.hand_lift import claw_palm_position
+
+    if task.name == "drill":
+        return claw_palm_position(task.body_pose("drill")[0] + [0.0, GRASP_Y, BARREL_Z])
+    if task.name == "hand_lift":
+        return claw_palm_position(task.body_pose("can")[0])
+    return None
+
+
 def replay(task, seed: int, ep: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Re-run the episode; per step the object position, the TCP position and task extras."""
     obs, _ = task.reset(seed=seed)
     name = OBJECT[task.name]
     out = collections.defaultdict(list)
+    grasp = expert_grasp(task)
     drift = 0.0
     for t, action in enumerate(ep["action"]):
         drift = max(drift, float(np.abs(obs["agent_pos"] - ep["state"][t]).max()))
@@ -48,6 +62,8 @@ def replay(task, seed: int, ep: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     out["object"].append(task.body_pose(name)[0])
     res = {k: np.asarray(v) for k, v in out.items()}
     res["drift"] = drift
+    if grasp is not None:
+        res["grasp"] = grasp
     if task.name == "pour":
         res["balls_in"] = task.balls_in_container()
         res["upright"] = task.bowl_upright_on_table()
@@ -69,17 +85,22 @@ def classify(task, ep: dict[str, np.ndarray], r: dict[str, np.ndarray]) -> str:
         # the largest closing step within 10 cm of the object (a gripper also narrows from fully open to its
         # pre-grasp opening at the start, far above the object); if none came that close, where it came nearest
         n = len(closing)
-        near = np.linalg.norm(r["tcp"][1:n + 1] - r["object"][1:n + 1], axis=1) < 0.10
+        # the Allegro hand's TCP is well above the object's origin when it grasps: measure from the palm position
+        # where the scripted expert closes it in this scene instead
+        ref = np.broadcast_to(r["grasp"], r["object"].shape) if "grasp" in r else r["object"]
+        what = "the expert's grasp point" if "grasp" in r else "the object"
+        near = np.linalg.norm(r["tcp"][1:n + 1] - ref[1:n + 1], axis=1) < 0.10
         near &= closing < -1e-4
         extra = f", opening {100 * tool[-1, 0]:.1f} cm at the end" if task.robot.kind == "gripper" else ""
         if not near.any():
-            d = r["tcp"][: n + 1] - r["object"][: n + 1]
+            d = r["tcp"][: n + 1] - ref[: n + 1]
             rel = 100 * d[int(np.argmin(np.linalg.norm(d, axis=1)))]
-            return (f"missed grasp (never closed within 10 cm of the object; nearest {rel[0]:+.1f}, {rel[1]:+.1f}, "
+            return (f"missed grasp (never closed within 10 cm of {what}; nearest {rel[0]:+.1f}, {rel[1]:+.1f}, "
                     f"{rel[2]:+.1f} cm{extra})")
         k = int(np.argmin(np.where(near, closing, np.inf))) + 1
-        rel = 100 * (r["tcp"][k] - r["object"][k])
-        return f"missed grasp (tool − object at closing {rel[0]:+.1f}, {rel[1]:+.1f}, {rel[2]:+.1f} cm{extra})"
+        rel = 100 * (r["tcp"][k] - ref[k])
+        label = "palm − the expert's grasp point" if "grasp" in r else "tool − object"
+        return f"missed grasp ({label} at closing {rel[0]:+.1f}, {rel[1]:+.1f}, {rel[2]:+.1f} cm{extra})"
     if z.max() >= 0.03 and z[-1] < 0.01:
         return "dropped"
     return f"weak grasp (rose {100 * z.max():.1f} cm, {100 * z[-1]:.1f} cm at the end)"

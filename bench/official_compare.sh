@@ -3,7 +3,8 @@
 # 20 unseen scenes (seeds 1000–1019) through the same observation stream (`dp3-eval`).
 # Usage: OFFICIAL=DIR SEED=s bash bench/official_compare.sh OUT_DIR [task:robot ...]
 #   DIR holds the official checkout (DIR/src/3D-Diffusion-Policy) and its environment (DIR/venv, made by
-#   bench/official_env.sh). Demonstrations are recorded exactly as bench/learning.sh records them (same seeds, same
+#   bench/official_env.sh; a copy extracted with `git archive` is not a checkout: OFFICIAL_COMMIT=sha records which
+#   commit it is). Demonstrations are recorded exactly as bench/learning.sh records them (same seeds, same
 #   DP3_COLLECT_ARGS); ours trains with dp3-train's defaults (plus DP3_TRAIN_ARGS), the official code for as many
 #   epochs as our run took (bench/official_dp3.py). Prints one table row per task: our success, theirs, and both
 #   training walls (their wall includes their data loading; the two runs never share the cores).

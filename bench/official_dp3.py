@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -111,8 +112,10 @@ def train(args: argparse.Namespace) -> None:
     wall = time.perf_counter() - t0
     ckpt = torch.load(out / "checkpoints" / "latest.ckpt", map_location="cpu", weights_only=False)
     torch.save(ckpt["state_dicts"]["ema_model"], out / "ema_state_dict.pt")
-    commit = subprocess.run(["git", "-C", str(official), "rev-parse", "HEAD"], capture_output=True,
-                            text=True).stdout.strip() or "unknown (not a git checkout)"
+    # a checkout's HEAD; a copy extracted with `git archive` has none, so OFFICIAL_COMMIT can say which it was
+    commit = (subprocess.run(["git", "-C", str(official), "rev-parse", "HEAD"], capture_output=True,
+                             text=True).stdout.strip() or os.environ.get("OFFICIAL_COMMIT")
+              or "unknown (not a git checkout; set OFFICIAL_COMMIT)")
     info = {"official_commit": commit, "dataset": str(args.dataset), "epochs": args.epochs, "seed": args.seed,
             "horizon": args.horizon, "n_obs_steps": args.n_obs_steps, "n_action_steps": args.n_action_steps,
             "val_ratio": args.val_ratio, "global_step": int(workspace.global_step), "train_wall_s": round(wall, 1),

@@ -42,6 +42,20 @@ def _train(*args, timeout=600):
                           env={**os.environ, "DP3_PROGRESS": "0"})
 
 
+def _train_here(capsys, *args: str) -> tuple[int, str]:
+    """dp3-train's entry point in this interpreter (no start-up of a new one): its exit code and what it wrote to
+    stderr. Its --threads setting is undone afterwards."""
+    from dp3_toolkit.policy.cli import train_main
+
+    threads = torch.get_num_threads()
+    capsys.readouterr()
+    try:
+        rc = train_main(list(args))
+    finally:
+        torch.set_num_threads(threads)
+    return rc, capsys.readouterr().err
+
+
 def test_training_run_folder(lift, tmp_path):
     run = tmp_path / "run"
     r = _train(str(lift), "--out", str(run), "--steps", "30", "--checkpoint-every", "10", *FAST)
@@ -103,43 +117,44 @@ def test_resume_after_kill_9_continues_at_the_same_step(lift, tmp_path):
         torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
 
 
-def test_refusals(lift, tmp_path):
+def test_refusals(lift, tmp_path, capsys):
+    # the console script once, for its exit code; the other refusals through its entry point in this process
     r = _train(str(lift), "--out", str(tmp_path / "h6"), "--horizon", "6", *FAST)
     assert r.returncode == 1 and "horizon must be a positive multiple of 4" in r.stderr
     empty = tmp_path / "empty.zarr"
     DatasetWriter.create(empty, {"robot": "gripper", "task": "lift"})
-    r = _train(str(empty), "--out", str(tmp_path / "e"), *FAST)
-    assert r.returncode == 1 and "DP3 needs data/point_cloud, data/state and data/action" in r.stderr
+    rc, err = _train_here(capsys, str(empty), "--out", str(tmp_path / "e"), *FAST)
+    assert rc == 1 and "DP3 needs data/point_cloud, data/state and data/action" in err
     nan = tmp_path / "nan.zarr"
     shutil.copytree(lift, nan)
     root = zarr.open_group(str(nan), mode="r+")
     root["data"]["state"][5, 2] = np.nan
-    r = _train(str(nan), "--out", str(tmp_path / "n"), *FAST)
-    assert r.returncode == 1 and "data/state has NaN or inf at frame 5" in r.stderr
+    rc, err = _train_here(capsys, str(nan), "--out", str(tmp_path / "n"), *FAST)
+    assert rc == 1 and "data/state has NaN or inf at frame 5" in err
     # resuming a run with a dataset of another layout
     run = tmp_path / "run"
-    assert _train(str(lift), "--out", str(run), "--steps", "5", *FAST).returncode == 0
+    assert _train_here(capsys, str(lift), "--out", str(run), "--steps", "5", *FAST)[0] == 0
     other = tmp_path / "other.zarr"
     ds = open_dataset(lift)
     w = DatasetWriter.create(other, {**ds.attrs, "action_names": ds.attrs["action_names"][:6]})
     ep = ds.episode(0)
     ep["action"] = ep["action"][:, :6]
     w.add_episode(ep)
-    r = _train(str(other), "--out", str(run), "--resume", *FAST)
-    assert r.returncode == 1 and "different dataset layout" in r.stderr
+    rc, err = _train_here(capsys, str(other), "--out", str(run), "--resume", *FAST)
+    assert rc == 1 and "different dataset layout" in err
     # resuming on the same layout with other data (an episode more) is refused, with what changed
     grown = tmp_path / "grown.zarr"
     shutil.copytree(lift, grown)
     w = DatasetWriter.open_or_create(grown, ds.attrs)
     w.add_episode(ds.episode(0), seed=7)
     run2 = tmp_path / "run2"
-    assert _train(str(lift), "--out", str(run2), "--steps", "5", *FAST).returncode == 0
+    assert _train_here(capsys, str(lift), "--out", str(run2), "--steps", "5", *FAST)[0] == 0
     before = (run2 / "latest.pt").read_bytes()
-    r = _train(str(grown), "--out", str(run2), "--resume", *FAST)
-    assert r.returncode == 1 and "changed since" in r.stderr and "2 → 3 episodes" in r.stderr, r.stderr
-    assert "another --out" in r.stderr and (run2 / "latest.pt").read_bytes() == before
-    r = _train(str(lift), "--out", str(run), *FAST)
-    assert r.returncode == 1 and "already holds a run" in r.stderr
+    rc, err = _train_here(capsys, str(grown), "--out", str(run2), "--resume", *FAST)
+    assert rc == 1 and "changed since" in err and "2 → 3 episodes" in err, err
+    assert "another --out" in err and (run2 / "latest.pt").read_bytes() == before
+    rc, err = _train_here(capsys, str(lift), "--out", str(run), *FAST)
+    assert rc == 1 and "already holds a run" in err
     r = subprocess.run([str(BIN / "dp3-eval"), str(tmp_path / "missing.pt")], capture_output=True, text=True)
     assert r.returncode == 1 and "no such checkpoint" in r.stderr
 

@@ -329,8 +329,6 @@ class Task(ABC):
         self.external, self.calibration, self._external_frames = src, cal, 0
 
     def _observe_external(self, obs: dict[str, np.ndarray]) -> None:
-        from dp3_toolkit.collect.camera_source import frame_cloud
-
         frame = self.external.read()
         if frame is None:
             raise CameraSourceError(f"camera {self.config.camera_source!r}: the recording ended after "
