@@ -33,24 +33,13 @@ from dp3_toolkit.dataset.store import open_dataset
 OBJECT = {"lift": "cube", "hand_lift": "can", "drill": "drill", "pour": "bowl"}
 
 
-def expert_grasp(task) -> np.ndarray | None:
-    """Where the scripted expert puts the palm to close the Allegro hand in this scene (None for the gripper)."""
-    from dp3_toolkit.collect.tasks.drill import BARREL_Z, GRASP_Y
-    from dp3_toolkit.collect.tasks.hand_lift import claw_palm_position
-
-    if task.name == "drill":
-        return claw_palm_position(task.body_pose("drill")[0] + [0.0, GRASP_Y, BARREL_Z])
-    if task.name == "hand_lift":
-        return claw_palm_position(task.body_pose("can")[0])
-    return None
-
-
 def replay(task, seed: int, ep: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Re-run the episode; per step the object position, the TCP position and task extras."""
     obs, _ = task.reset(seed=seed)
     name = OBJECT[task.name]
     out = collections.defaultdict(list)
-    grasp = expert_grasp(task)
+    expert = task.make_expert()  # the Allegro experts say where they close the hand in this scene
+    grasp = expert.grasp_position() if hasattr(expert, "grasp_position") else None
     drift = 0.0
     for t, action in enumerate(ep["action"]):
         drift = max(drift, float(np.abs(obs["agent_pos"] - ep["state"][t]).max()))
@@ -87,8 +76,11 @@ def classify(task, ep: dict[str, np.ndarray], r: dict[str, np.ndarray]) -> str:
         n = len(closing)
         # the Allegro hand's TCP is well above the object's origin when it grasps: measure from the palm position
         # where the scripted expert closes it in this scene instead
-        ref = np.broadcast_to(r["grasp"], r["object"].shape) if "grasp" in r else r["object"]
-        what = "the expert's grasp point" if "grasp" in r else "the object"
+        if "grasp" in r:
+            ref, what, label = np.broadcast_to(r["grasp"], r["object"].shape), "the expert's grasp point", \
+                "palm − the expert's grasp point"
+        else:
+            ref, what, label = r["object"], "the object", "tool − object"
         near = np.linalg.norm(r["tcp"][1:n + 1] - ref[1:n + 1], axis=1) < 0.10
         near &= closing < -1e-4
         extra = f", opening {100 * tool[-1, 0]:.1f} cm at the end" if task.robot.kind == "gripper" else ""
@@ -99,7 +91,6 @@ def classify(task, ep: dict[str, np.ndarray], r: dict[str, np.ndarray]) -> str:
                     f"{rel[2]:+.1f} cm{extra})")
         k = int(np.argmin(np.where(near, closing, np.inf))) + 1
         rel = 100 * (r["tcp"][k] - ref[k])
-        label = "palm − the expert's grasp point" if "grasp" in r else "tool − object"
         return f"missed grasp ({label} at closing {rel[0]:+.1f}, {rel[1]:+.1f}, {rel[2]:+.1f} cm{extra})"
     if z.max() >= 0.03 and z[-1] < 0.01:
         return "dropped"

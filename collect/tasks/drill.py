@@ -88,11 +88,15 @@ class Drill(Task):
 class DrillExpert(WaypointExpert):
     lift = 0.06
 
+    def grasp_position(self) -> np.ndarray:
+        """Where the palm closes on the barrel, from the drill's current pose."""
+        drill, _ = self.task.body_pose("drill")
+        return claw_palm_position(drill + [0.0, GRASP_Y, BARREL_Z])
+
     def phases(self) -> list:
         t = self.task
-        drill, _ = t.body_pose("drill")
         rot = claw_rotation()
-        grasp = claw_palm_position(drill + [0.0, GRASP_Y, BARREL_Z])
+        grasp = self.grasp_position()
         lifted = grasp + [0.0, 0.0, self.lift]
 
         def to_cube(push: float):

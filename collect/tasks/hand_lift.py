@@ -75,11 +75,13 @@ class HandLift(Task):
 
 
 class HandLiftExpert(WaypointExpert):
+    def grasp_position(self) -> np.ndarray:
+        """Where the palm closes around the can, from the can's current pose."""
+        return claw_palm_position(self.task.body_pose("can")[0])
+
     def phases(self) -> list:
-        t = self.task
-        can, _ = t.body_pose("can")
         rot = claw_rotation()
-        grasp = claw_palm_position(can)
+        grasp = self.grasp_position()
         above = grasp + [0.0, 0.0, 0.10]
         return [
             lambda: (above, rot, HAND_OPEN, 16),
