@@ -98,7 +98,8 @@ def plan_alone(policy: Policy, gap: float, n: int = 15) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1, dp3-deploy's default; 0: torch's default, all cores)")
     ap.add_argument("--process", action="store_true", help="the simulated robot in its own process")
     ap.add_argument("--inference-steps", type=int, help="DDIM steps per plan (default: the checkpoint's, 10)")
     args = ap.parse_args()

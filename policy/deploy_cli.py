@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --record: keep a rollout that the robot or camera cut short (marked failed)")
     ap.add_argument("--record", metavar="OUT.zarr", help="write every rollout as an episode of a new dataset")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="CPU threads for torch (default 1: the robot's controller, the SDK's threads or the "
+                         "simulated robot's process, keeps a core; on 2 cores a second torch thread made the first "
+                         "action slower and its p95 twice as long, bench/RESULTS.md)")
     ap.add_argument("--inference-steps", type=int,
                     help="DDIM steps per plan (default: the checkpoint's); fewer plan faster — check with dp3-eval "
                          "--inference-steps first")
@@ -77,6 +81,11 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
     if args.record and Path(args.record).exists():
         raise DatasetError(f"{args.record} already exists; --record writes a new dataset, choose another path")
+    if args.threads <= 0:
+        raise ValueError(f"--threads must be positive, got {args.threads}")
+    import torch
+
+    torch.set_num_threads(args.threads)
     policy = Policy.load(args.checkpoint, device=args.device, inference_steps=args.inference_steps)
     meta = policy.meta
     sim = args.robot.split(":")[0] == "sim"

@@ -66,7 +66,7 @@ def test_dp3_deploy_records_rollouts_and_timing(checkpoint, tmp_path):
     assert ds.attrs["state_names"] == Policy.load(checkpoint, device="cpu").state_names
 
 
-def test_deploy_refusals(checkpoint, tmp_path):
+def test_deploy_refusals(checkpoint, tmp_path, capsys):
     policy = Policy.load(checkpoint, device="cpu")
     hand = SimRobot("allegro", config=TaskConfig())
     with pytest.raises(DeploymentError, match="reports 16 tool value"):
@@ -92,6 +92,10 @@ def test_deploy_refusals(checkpoint, tmp_path):
     assert p.returncode == 1 and "differ from the training data's" in p.stderr
     p = deploy("--robot", "sim", "--record", tmp_path / "c.json")
     assert p.returncode == 1 and "already exists" in p.stderr
+    from dp3_toolkit.policy.deploy_cli import main
+
+    assert main([str(checkpoint), "--threads", "0", "--device", "cpu"]) == 1
+    assert "--threads must be positive" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("keep", [False, True])
