@@ -2,7 +2,8 @@
 # Success of Simple DP3 with 10 scripted demos per built-in task: collect → dp3-train (1500 steps) → dp3-eval on 20
 # unseen scenes (seeds 1000–1019). Usage: bash bench/learning.sh [OUT_DIR] [task:robot ...]
 # Extra dp3-train options go in DP3_TRAIN_ARGS (e.g. "--augment-shift 0" for the official recipe), extra
-# dp3-collect options in DP3_COLLECT_ARGS (e.g. "--expert-noise 0.01"). SEED=s (default
+# dp3-collect options in DP3_COLLECT_ARGS (e.g. "--expert-noise 0.01"); DP3_EVAL_STEPS="5 3" also evaluates the
+# checkpoint with those DDIM step counts. SEED=s (default
 # 0) records the demos from scene seeds 100000·s on (dp3-collect's default --scenes cover picks them from the pool
 # 100000·s … 100000·s + 199; with --scenes sequential they are 100000·s … +9) and trains with seed s, so seeds are independent demo sets and runs; the evaluation scenes stay
 # 1000–1019, outside every pool. The rollouts go to OUT_DIR/TASK/rollouts.zarr (python bench/failures.py sorts the
@@ -25,4 +26,9 @@ for t in "${tasks[@]}"; do
   "$bin/dp3-eval" "$d/run/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$d/eval.json" \
     --record "$d/rollouts.zarr" >> "$d/log" 2>&1
   echo "| $task | $robot | seed $seed ${DP3_COLLECT_ARGS:-} ${DP3_TRAIN_ARGS:-} | $(grep " successful = " "$d/log" | tail -1 | sed 's/.*: //') | ${wall} s |"
+  for k in ${DP3_EVAL_STEPS:-}; do  # the same checkpoint and scenes with K DDIM steps per plan (e.g. "5 3")
+    "$bin/dp3-eval" "$d/run/latest.pt" --episodes 20 --seed 1000 --workers 2 --inference-steps "$k" \
+      --json "$d/eval-k$k.json" > "$d/log-k$k" 2>&1
+    echo "|   … $k DDIM steps | $(grep " successful = " "$d/log-k$k" | tail -1 | sed 's/.*: //') |"
+  done
 done
