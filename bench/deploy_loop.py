@@ -101,7 +101,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1, dp3-deploy's default; 0: torch's default, all cores)")
     ap.add_argument("--process", action="store_true", help="the simulated robot in its own process")
-    ap.add_argument("--inference-steps", type=int, help="DDIM steps per plan (default: the checkpoint's, 10)")
+    ap.add_argument("--inference-steps", type=int,
+                    help="DDIM steps per plan (default: the checkpoint's, 5 on dp3-toolkit datasets)")
     args = ap.parse_args()
     if args.threads:
         import torch

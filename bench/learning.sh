@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# Success of Simple DP3 with 10 scripted demos per built-in task: collect → dp3-train (1500 steps) → dp3-eval on 20
+# Success of Simple DP3 with 10 scripted demos per built-in task: collect → dp3-train (its defaults: 3000 steps, and
+# from the dataset the augmentation, normalizer floor and DDIM steps) → dp3-eval on 20
 # unseen scenes (seeds 1000–1019). Usage: bash bench/learning.sh [OUT_DIR] [task:robot ...]
-# Extra dp3-train options go in DP3_TRAIN_ARGS (e.g. "--augment-shift 0" for the official recipe), extra
+# Extra dp3-train options go in DP3_TRAIN_ARGS (e.g. "--augment-shift 0" for the official recipe, "--steps 1500" for
+# the protocol before 2026-12-18), extra
 # dp3-collect options in DP3_COLLECT_ARGS (e.g. "--expert-noise 0.01"); DP3_EVAL_STEPS="5 3" also evaluates the
 # checkpoint with those DDIM step counts. SEED=s (default
 # 0) records the demos from scene seeds 100000·s on (dp3-collect's default --scenes cover picks them from the pool
@@ -21,7 +23,7 @@ for t in "${tasks[@]}"; do
     --out "$d/data.zarr" --no-mcap ${DP3_COLLECT_ARGS:-} > "$d/log" 2>&1
   start=$(date +%s)
   # shellcheck disable=SC2086
-  "$bin/dp3-train" "$d/data.zarr" --out "$d/run" --steps 1500 --eval-episodes 0 --seed "$seed" ${DP3_TRAIN_ARGS:-} >> "$d/log" 2>&1
+  "$bin/dp3-train" "$d/data.zarr" --out "$d/run" --eval-episodes 0 --seed "$seed" ${DP3_TRAIN_ARGS:-} >> "$d/log" 2>&1
   wall=$(($(date +%s) - start))
   "$bin/dp3-eval" "$d/run/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$d/eval.json" \
     --record "$d/rollouts.zarr" >> "$d/log" 2>&1

@@ -59,7 +59,8 @@ def train_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-obs-steps", type=int, default=2)
     ap.add_argument("--n-action-steps", type=int, default=3)
     ap.add_argument("--scheduler", choices=("ddim", "ddpm", "dpmsolver++"), default="ddim")
-    ap.add_argument("--inference-steps", type=int, default=10)
+    ap.add_argument("--inference-steps", type=int, default=None,
+                    help="denoising steps per plan. Default: 5 with DDIM on dp3-toolkit datasets, else the paper's 10")
     ap.add_argument("--eval-every", type=int, help="epochs between simulated rollouts (default: ~5 per run)")
     ap.add_argument("--eval-episodes", type=int, default=10, help="rollouts per evaluation (0: none)")
     ap.add_argument("--checkpoint-every", type=int, default=200, help="optimizer steps between checkpoints")

@@ -153,6 +153,8 @@ def test_inference_steps_override_at_load_and_in_dp3_eval(run):
     plan, and an impossible count is refused with the valid range."""
     import subprocess
 
+    from dp3_toolkit.policy.train import AUTO_INFERENCE_STEPS
+
     data, ckpt = run
     ds = open_dataset(data)
     ep = ds.episode(0)
@@ -160,7 +162,7 @@ def test_inference_steps_override_at_load_and_in_dp3_eval(run):
     plans = {}
     for steps in (None, 3):
         policy = Policy.load(ckpt, device="cpu", inference_steps=steps)
-        assert policy.config.num_inference_steps == (steps or 10)
+        assert policy.config.num_inference_steps == (steps or AUTO_INFERENCE_STEPS)  # the dataset's default
         policy.reset()
         policy.seed(0)
         policy.observe(obs)

@@ -277,6 +277,21 @@ def test_translation_augmentation_moves_points_state_and_actions_together(lift, 
         TrainingData(ods, opc, torch.device("cpu"), shift=0.05)
 
 
+def test_recipe_defaults_are_the_papers_on_datasets_without_our_metadata(lift, tmp_path):
+    """The official generators' layout gets the paper's recipe exactly (no augmentation, no normalizer floor, 10
+    DDIM steps); a dp3-toolkit recording gets the automatic values."""
+    from dp3_toolkit.policy.train import AUTO_INFERENCE_STEPS, PAPER_INFERENCE_STEPS, recipe_defaults
+    from tests.test_store import _official_store
+
+    path = tmp_path / "official.zarr"
+    _official_store(path)
+    assert recipe_defaults(open_dataset(path)) == {"augment_shift": 0.0, "augment_rotate": 0.0,
+                                                   "state_min_range": 0.0,
+                                                   "num_inference_steps": PAPER_INFERENCE_STEPS}
+    assert PAPER_INFERENCE_STEPS == 10 and AUTO_INFERENCE_STEPS < PAPER_INFERENCE_STEPS
+    assert recipe_defaults(open_dataset(lift))["num_inference_steps"] == AUTO_INFERENCE_STEPS
+
+
 def test_yaw_augmentation_turns_points_state_and_actions_together(lift):
     """--augment-rotate: one turn per window about the vertical axis through the pivot, applied to the real points,
     the TCP position and the TCP orientation (R ← Rz(θ)·R) of state and actions; z, gripper and padding unchanged."""
