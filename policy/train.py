@@ -54,9 +54,10 @@ AUTO_ROTATE = 15.0
 YAW_SPREAD_FOR_ROTATE = 10.0
 #: The normalizer floor (range) for agent_pos channels used by default on dp3-toolkit datasets.
 AUTO_STATE_MIN_RANGE = 0.1
-#: DDIM steps per plan: the paper's 10 on datasets without dp3-toolkit metadata, 5 on ours (the same success on the
-#: four built-in tasks, three seeds each, and half the plan's latency; bench/RESULTS.md "Deploy loop").
-PAPER_INFERENCE_STEPS = 10
+#: Denoising steps per plan: the paper's (PolicyConfig's default, 10) on datasets without dp3-toolkit metadata and
+#: with other schedulers, 5 with DDIM on ours (the same success on the four built-in tasks, three seeds each, and
+#: half the plan's latency; bench/RESULTS.md "Deploy loop").
+PAPER_INFERENCE_STEPS = PolicyConfig.num_inference_steps
 AUTO_INFERENCE_STEPS = 5
 #: --precision: the autocast dtype of forward and loss (None: plain fp32).
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -93,8 +94,9 @@ class TrainConfig:
     wandb: bool = False
 
 
-def recipe_defaults(ds: Dataset) -> dict[str, float | int]:
-    """The automatic values of the settings left at None, chosen from the dataset alone (no per-task flags)."""
+def recipe_defaults(ds: Dataset, scheduler: str = "ddim") -> dict[str, float | int]:
+    """The automatic values of the settings left at None, chosen from the dataset (and, for the step count, the
+    sampler) alone (no per-task flags)."""
     if not ds.attrs.get("schema_version"):  # no dp3-toolkit metadata (the official generators'): the paper's recipe
         return {"augment_shift": 0.0, "augment_rotate": 0.0, "state_min_range": 0.0,
                 "num_inference_steps": PAPER_INFERENCE_STEPS}
@@ -111,7 +113,7 @@ def recipe_defaults(ds: Dataset) -> dict[str, float | int]:
         except TrainingError:
             pass
     return {"augment_shift": shift, "augment_rotate": rotate, "state_min_range": AUTO_STATE_MIN_RANGE,
-            "num_inference_steps": AUTO_INFERENCE_STEPS}
+            "num_inference_steps": AUTO_INFERENCE_STEPS if scheduler == "ddim" else PAPER_INFERENCE_STEPS}
 
 
 class EMA:
@@ -207,14 +209,14 @@ class Trainer:
             cfg = TrainConfig(**{**tc, "betas": tuple(tc["betas"])})
             pc = start["policy_config"]
         else:
-            auto = recipe_defaults(ds)
+            auto = recipe_defaults(ds, (policy_config or {}).get("scheduler", "ddim"))
             steps = auto.pop("num_inference_steps")
             cfg = replace(cfg, **{k: v for k, v in auto.items() if getattr(cfg, k) is None})
             pc = {"state_dim": layout["state_dim"], "action_dim": layout["action_dim"],
                   "num_points": layout["num_points"], "state_names": layout["state_names"],
                   "action_names": layout["action_names"], **(policy_config or {})}
-            if pc.get("num_inference_steps") is None:  # the automatic count is measured for DDIM only
-                pc["num_inference_steps"] = steps if pc.get("scheduler", "ddim") == "ddim" else PAPER_INFERENCE_STEPS
+            if pc.get("num_inference_steps") is None:
+                pc["num_inference_steps"] = steps
         if cfg.precision not in PRECISIONS:
             raise TrainingError(f"--precision {cfg.precision}: choose one of {', '.join(PRECISIONS)}")
         try:
