@@ -130,7 +130,8 @@ def eval_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="also write the results as JSON")
     ap.add_argument("--export-onnx", help="write the denoiser as ONNX and exit")
     ap.add_argument("--inference-steps", type=int,
-                    help="DDIM steps per plan (default: the checkpoint's, 10); fewer plan faster — measure success")
+                    help="DDIM steps per plan (default: the checkpoint's — 5 on dp3-toolkit datasets, the paper's 10 "
+                         "otherwise); fewer plan faster — measure success")
     args = ap.parse_args(argv)
     try:
         if args.export_onnx:
