@@ -7,7 +7,8 @@
 #   commit it is). Demonstrations are recorded exactly as bench/learning.sh records them (same seeds, same
 #   DP3_COLLECT_ARGS); ours trains with dp3-train's defaults (plus DP3_TRAIN_ARGS), the official code for as many
 #   epochs as our run took (bench/official_dp3.py). Prints one table row per task: our success, theirs, and both
-#   training walls (their wall includes their data loading; the two runs never share the cores).
+#   training walls (their wall includes their data loading; the two runs never share the cores). Each checkpoint
+#   samples with its own recipe's DDIM step count; where they differ, ours is evaluated at the official count too.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:?usage: OFFICIAL=DIR bash bench/official_compare.sh OUT_DIR [task:robot ...]}"; shift
@@ -35,6 +36,17 @@ for t in "${tasks[@]}"; do
     ckpt="$d/$who/latest.pt"; [[ $who == official ]] && ckpt="$d/official/dp3_toolkit.pt"
     "$bin/dp3-eval" "$ckpt" --episodes 20 --seed 1000 --workers 2 --json "$d/eval_$who.json" >> "$d/log" 2>&1
   done
+  # each samples with its own recipe's DDIM steps (ours: 5 on our datasets; the official checkpoint: its config's
+  # 10); when they differ ours is also evaluated at the official count, so the row has a step-matched cell
+  steps() { "$bin/python" -c "import sys; from dp3_toolkit.policy.checkpoint import load_checkpoint as l
+print(l(sys.argv[1])['policy_config']['num_inference_steps'])" "$1"; }
+  ours_k=$(steps "$d/ours/latest.pt"); theirs_k=$(steps "$d/official/dp3_toolkit.pt")
   rate() { "$bin/python" -c "import json,sys; r=json.load(open(sys.argv[1])); print(f\"{r['successes']}/20\")" "$1"; }
-  echo "| $task | $robot | seed $seed | $epochs epochs | ours $(rate "$d/eval_ours.json") (${ours_wall} s) | official $(rate "$d/eval_official.json") (${theirs_wall} s) |"
+  matched=""
+  if [[ $ours_k != "$theirs_k" ]]; then
+    "$bin/dp3-eval" "$d/ours/latest.pt" --episodes 20 --seed 1000 --workers 2 --inference-steps "$theirs_k" \
+      --json "$d/eval_ours_${theirs_k}steps.json" >> "$d/log" 2>&1
+    matched=", $(rate "$d/eval_ours_${theirs_k}steps.json") at $theirs_k"
+  fi
+  echo "| $task | $robot | seed $seed | $epochs epochs | ours $(rate "$d/eval_ours.json") at $ours_k steps$matched (${ours_wall} s) | official $(rate "$d/eval_official.json") at $theirs_k steps (${theirs_wall} s) |"
 done
