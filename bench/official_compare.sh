@@ -38,10 +38,9 @@ for t in "${tasks[@]}"; do
   done
   # each samples with its own recipe's DDIM steps (ours: 5 on our datasets; the official checkpoint: its config's
   # 10); when they differ ours is also evaluated at the official count, so the row has a step-matched cell
-  steps() { "$bin/python" -c "import sys; from dp3_toolkit.policy.checkpoint import load_checkpoint as l
-print(l(sys.argv[1])['policy_config']['num_inference_steps'])" "$1"; }
-  ours_k=$(steps "$d/ours/latest.pt"); theirs_k=$(steps "$d/official/dp3_toolkit.pt")
-  rate() { "$bin/python" -c "import json,sys; r=json.load(open(sys.argv[1])); print(f\"{r['successes']}/20\")" "$1"; }
+  field() { "$bin/python" -c "import json,sys; print(json.load(open(sys.argv[1]))[sys.argv[2]])" "$1" "$2"; }
+  rate() { echo "$(field "$1" successes)/20"; }
+  ours_k=$(field "$d/eval_ours.json" inference_steps); theirs_k=$(field "$d/eval_official.json" inference_steps)
   matched=""
   if [[ $ours_k != "$theirs_k" ]]; then
     "$bin/dp3-eval" "$d/ours/latest.pt" --episodes 20 --seed 1000 --workers 2 --inference-steps "$theirs_k" \

@@ -209,7 +209,7 @@ class Trainer:
             cfg = TrainConfig(**{**tc, "betas": tuple(tc["betas"])})
             pc = start["policy_config"]
         else:
-            auto = recipe_defaults(ds, (policy_config or {}).get("scheduler", "ddim"))
+            auto = recipe_defaults(ds, (policy_config or {}).get("scheduler", PolicyConfig.scheduler))
             steps = auto.pop("num_inference_steps")
             cfg = replace(cfg, **{k: v for k, v in auto.items() if getattr(cfg, k) is None})
             pc = {"state_dim": layout["state_dim"], "action_dim": layout["action_dim"],
