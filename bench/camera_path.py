@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from dp3_toolkit import collect
-from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
+from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
 from dp3_toolkit.collect.camera_source import frame_cloud
 from dp3_toolkit.collect.realsense import (RealSenseConfig, RealSenseSource, StreamIntrinsics, align_depth_to_color,
                                           rays)

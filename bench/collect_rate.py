@@ -18,7 +18,7 @@ import numpy as np
 from dp3_toolkit import collect
 from dp3_toolkit.collect.live import LiveCollector
 from dp3_toolkit.collect.recording import dataset_metadata
-from dp3_toolkit.collect.tasks import TASKS
+from dp3_toolkit.collect.sim.tasks import TASKS
 from dp3_toolkit.dataset.mcap_log import McapLogger
 from dp3_toolkit.dataset.store import DatasetWriter
 

@@ -40,7 +40,7 @@ def checkpoint(tmp: Path, points: int) -> Path:
 
 def measure(policy: Policy, steps: int, replay: bool, process: bool = False) -> dict[str, float]:
     if process:
-        from dp3_toolkit.collect.robot_io.sim_process import ProcessSimRobot
+        from dp3_toolkit.collect.sim.sim_process import ProcessSimRobot
         from dp3_toolkit.policy.evaluate import eval_task_spec
 
         name, robot_name, cfg = eval_task_spec(policy.meta)

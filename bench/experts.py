@@ -11,7 +11,7 @@ import argparse
 import time
 
 from dp3_toolkit import collect
-from dp3_toolkit.collect.tasks import TASKS
+from dp3_toolkit.collect.sim.tasks import TASKS
 
 
 def run(task_name: str, episodes: int, first_seed: int) -> dict:

@@ -38,8 +38,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dp3_toolkit import collect  # noqa: E402,F401
-from dp3_toolkit.collect.robots import get_robot  # noqa: E402
-from dp3_toolkit.collect.robots.allegro import hand_xml  # noqa: E402
+from dp3_toolkit.collect.sim.robots import get_robot  # noqa: E402
+from dp3_toolkit.collect.sim.robots.allegro import hand_xml  # noqa: E402
 from dp3_toolkit.retarget import HandRetargeter, LandmarkFile, RetargetConfig, Retargeter, evaluate  # noqa: E402
 from dp3_toolkit.retarget.metrics import jitter, limit_violations, pinch_distances, vector_errors  # noqa: E402
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from dp3_toolkit import collect
 from dp3_toolkit.dataset.pointcloud import PointCloudConfig, PointCloudProcessor
-from dp3_toolkit.collect.tasks import TASKS
+from dp3_toolkit.collect.sim.tasks import TASKS
 
 
 def numpy_fps(points: np.ndarray, k: int) -> np.ndarray:

@@ -5,14 +5,14 @@ tabletop tasks with scripted experts. Import order matters for headless renderin
 here, before anything imports ``mujoco``.
 """
 
-from dp3_toolkit.collect._gl import choose_gl_backend
+from dp3_toolkit.collect.sim.gl import choose_gl_backend
 
 choose_gl_backend()
 
-from dp3_toolkit.collect.camera import CameraConfig, DepthCamera  # noqa: E402
+from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera  # noqa: E402
 from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor  # noqa: E402
-from dp3_toolkit.collect.robots import Robot, get_robot, list_robots, register_robot  # noqa: E402
-from dp3_toolkit.collect.tasks import Task, TaskConfig, list_tasks, make_task  # noqa: E402
+from dp3_toolkit.collect.sim.robots import Robot, get_robot, list_robots, register_robot  # noqa: E402
+from dp3_toolkit.collect.sim.tasks import Task, TaskConfig, list_tasks, make_task  # noqa: E402
 
 __all__ = [
     "CameraConfig",

@@ -138,7 +138,7 @@ def _board(args: argparse.Namespace) -> int:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from dp3_toolkit.collect.calibration_sim import SimCalibrationRig
+    from dp3_toolkit.collect.sim.calibration_rig import SimCalibrationRig
 
     setup = args.setup.replace("-", "_")
     if args.poses < 1:
@@ -226,7 +226,7 @@ def _capture(args: argparse.Namespace) -> int:
     setup = args.setup.replace("-", "_")
     rig = None
     if args.robot == "sim":
-        from dp3_toolkit.collect.calibration_sim import SimCalibrationRig
+        from dp3_toolkit.collect.sim.calibration_rig import SimCalibrationRig
 
         rig = SimCalibrationRig(setup)
         board, operator = rig.board, iter(rig.poses(1000, seed=args.seed))

@@ -166,27 +166,6 @@ def _world_rays(ray: np.ndarray, T: np.ndarray) -> np.ndarray:
     return hit[1]
 
 
-class MujocoCameraSource(CameraSource):
-    """The simulated task camera: renders the task's current state on every `read`."""
-
-    def __init__(self, task: Any) -> None:
-        if task.camera is None:
-            raise CameraSourceError("the task was built with render=False; it has no camera to read")
-        self.task = task
-        self._n = 0
-        cfg = task.config.camera
-        self.info = {"kind": "mujoco", "name": task.camera.camera_name, "width": cfg.width, "height": cfg.height,
-                     "rgb": bool(cfg.rgb)}
-
-    def _read(self) -> CameraFrame:
-        cam, data = self.task.camera, self.task.data
-        color = cam.render_rgb(data) if self.task.config.camera.rgb else None
-        frame = CameraFrame(cam.render_depth(data), cam.intrinsics, float(data.time), color, cam.extrinsics(data),
-                            self._n)
-        self._n += 1
-        return frame
-
-
 #: The RealSense ROS 2 wrapper's colour-aligned depth and its camera info.
 MCAP_DEFAULT_TOPICS = ("/camera/camera/aligned_depth_to_color/image_raw",
                        "/camera/camera/aligned_depth_to_color/camera_info")

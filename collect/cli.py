@@ -26,16 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-from dp3_toolkit.collect._gl import choose_gl_backend
+from dp3_toolkit.collect.sim.gl import choose_gl_backend
 
 choose_gl_backend()
 
-from dp3_toolkit.collect.camera import CameraConfig  # noqa: E402
+from dp3_toolkit.collect.sim.camera import CameraConfig  # noqa: E402
 from dp3_toolkit.collect.errors import WorkcellError  # noqa: E402
 from dp3_toolkit.collect.recording import dataset_metadata, log_episode, mcap_path_for  # noqa: E402
-from dp3_toolkit.collect.robots import get_robot, list_robots  # noqa: E402
-from dp3_toolkit.collect.tasks import default_task, list_tasks, make_task  # noqa: E402
-from dp3_toolkit.collect.tasks.base import TaskConfig  # noqa: E402
+from dp3_toolkit.collect.sim.robots import get_robot, list_robots  # noqa: E402
+from dp3_toolkit.collect.sim.tasks import default_task, list_tasks, make_task  # noqa: E402
+from dp3_toolkit.collect.sim.tasks.base import TaskConfig  # noqa: E402
 from dp3_toolkit.dataset.errors import DatasetError  # noqa: E402
 from dp3_toolkit.dataset.mcap_log import McapLogger  # noqa: E402
 from dp3_toolkit.dataset.store import DatasetWriter, open_dataset  # noqa: E402
@@ -250,7 +250,7 @@ def _run_interface(args: argparse.Namespace) -> int:
     if out.exists():  # appending: keep the dataset's rotation reference, or its rotation vectors would mix frames
         home = open_dataset(out).attrs.get("home_rotation")
     if sim:
-        from dp3_toolkit.collect.robot_io.sim_process import ProcessSimRobot
+        from dp3_toolkit.collect.sim.sim_process import ProcessSimRobot
 
         robot_name = arg or "gripper"
         task_name = args.task or default_task(robot_name)

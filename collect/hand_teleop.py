@@ -21,7 +21,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from dp3_toolkit.collect.errors import WorkcellError
-from dp3_toolkit.collect.tasks.base import Task
+from dp3_toolkit.collect.sim.tasks.base import Task
 from dp3_toolkit.retarget import HandFrame, HandSource, Retargeter, RetargetConfig
 from dp3_toolkit.retarget.arm import WristMapper
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dp3_toolkit.collect.recording import EpisodeBuffer, log_step
-from dp3_toolkit.collect.tasks.base import Task
+from dp3_toolkit.collect.sim.tasks.base import Task
 from dp3_toolkit.collect.teleop import COMMAND_KEYS, KEY_HELP, MOTION_KEYS, HeldKeys, TeleopTarget
 from dp3_toolkit.dataset.mcap_log import McapLogger
 from dp3_toolkit.dataset.store import DatasetWriter
@@ -295,7 +295,7 @@ class LiveCollector:
     def _start_browser(self, host: str, port: int) -> None:
         import viser
 
-        from dp3_toolkit.collect.scene3d import (
+        from dp3_toolkit.collect.sim.scene3d import (
             CloudView,
             MujocoView,
             add_camera_frustum,

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from dp3_toolkit.collect.tasks.base import Task
+from dp3_toolkit.collect.sim.tasks.base import Task
 from dp3_toolkit.dataset.mcap_log import McapLogger
 
 

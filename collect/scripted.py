@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from dp3_toolkit.collect.recording import EpisodeBuffer
-from dp3_toolkit.collect.tasks import make_task
-from dp3_toolkit.collect.tasks.base import TaskConfig
+from dp3_toolkit.collect.sim.tasks import make_task
+from dp3_toolkit.collect.sim.tasks.base import TaskConfig
 
 
 @dataclass
@@ -72,7 +72,7 @@ def run_expert_episode(task, seed: int, noise: float = 0.0) -> EpisodeResult:
 
 def _worker(task_name: str, robot: str, config: TaskConfig, seeds: mp.Queue, results: mp.Queue,
             noise: float = 0.0) -> None:
-    from dp3_toolkit.collect._gl import choose_gl_backend
+    from dp3_toolkit.collect.sim.gl import choose_gl_backend
 
     choose_gl_backend()
     task = make_task(task_name, robot, config)

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from dp3_toolkit.collect._gl import choose_gl_backend
+from dp3_toolkit.collect.sim.gl import choose_gl_backend
 
 choose_gl_backend()
 
@@ -98,7 +98,7 @@ def train_main(argv: list[str] | None = None) -> int:
                   "num_inference_steps": args.inference_steps}
     try:
         from dp3_toolkit.dataset.store import open_dataset
-        from dp3_toolkit.collect.tasks import TASKS
+        from dp3_toolkit.collect.sim.tasks import TASKS
 
         ds = open_dataset(args.dataset)
         evaluate = _in_training_evaluator() if ds.attrs.get("task") in TASKS and args.eval_episodes > 0 else None

@@ -95,7 +95,7 @@ def _run(args: argparse.Namespace) -> int:
         task = make_eval_task(meta)
         check_task(policy, task)
         if args.realtime:
-            from dp3_toolkit.collect.robot_io.sim_process import ProcessSimRobot
+            from dp3_toolkit.collect.sim.sim_process import ProcessSimRobot
             from dp3_toolkit.policy.evaluate import eval_task_spec
 
             name, robot_name, cfg = eval_task_spec(meta)

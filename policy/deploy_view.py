@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from dp3_toolkit.collect.scene3d import CloudView, add_crop_box, frame_workcell
+from dp3_toolkit.collect.sim.scene3d import CloudView, add_crop_box, frame_workcell
 
 
 def _stopper(runner: Any, robot: Any, by: str):

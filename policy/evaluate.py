@@ -46,8 +46,8 @@ def make_eval_task(meta: dict[str, Any], render_rgb: bool = False):
 def eval_task_spec(meta: dict[str, Any], render_rgb: bool = False):
     """(task name, robot, `TaskConfig`) of the dataset's task — what `make_eval_task` builds, in picklable form."""
     from dp3_toolkit import collect
-    from dp3_toolkit.collect.camera import CameraConfig
-    from dp3_toolkit.collect.tasks import TASKS
+    from dp3_toolkit.collect.sim.camera import CameraConfig
+    from dp3_toolkit.collect.sim.tasks import TASKS
 
     task_name, robot = meta.get("task"), meta.get("robot")
     if task_name not in TASKS:
@@ -127,7 +127,7 @@ def _run(policy: Policy, task, seeds: list[int], record: bool) -> list[tuple]:
 
 def _worker(args) -> list[tuple]:
     path, device, seeds, record, inference_steps = args
-    from dp3_toolkit.collect._gl import choose_gl_backend
+    from dp3_toolkit.collect.sim.gl import choose_gl_backend
 
     choose_gl_backend()
     import torch
@@ -186,7 +186,7 @@ def evaluate_checkpoint(
 def _write_video(policy: Policy, seed: int, out: str) -> None:
     import cv2
 
-    from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
+    from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
 
     task = make_eval_task(policy.meta)
     cam = DepthCamera(task.model, "front", CameraConfig(320, 240, rgb=True))

@@ -21,7 +21,7 @@ from dp3_toolkit.collect.calibration import (
     pose_error,
     solve_hand_eye,
 )
-from dp3_toolkit.collect.calibration_sim import SimCalibrationRig
+from dp3_toolkit.collect.sim.calibration_rig import SimCalibrationRig
 from dp3_toolkit.collect.errors import CalibrationError
 from dp3_toolkit.collect.rotations import rotvec_to_matrix
 

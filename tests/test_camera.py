@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dp3_toolkit import collect
-from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
+from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
 from dp3_toolkit.dataset.pointcloud import backproject
 from dp3_toolkit.collect.errors import InvalidCameraError
 

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pyrealsense2 as rs
 import pytest
-from dp3_toolkit.collect.camera_source import (
-    CameraFrame, McapCameraSource, MujocoCameraSource, frame_cloud, open_camera)
+from dp3_toolkit.collect.camera_source import CameraFrame, McapCameraSource, frame_cloud, open_camera
 from dp3_toolkit.collect.errors import CameraSourceError
+from dp3_toolkit.collect.sim.sim_camera import MujocoCameraSource
 from dp3_toolkit.collect.realsense import (
     RealSenseConfig,
     RealSenseSource,

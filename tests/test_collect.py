@@ -71,8 +71,8 @@ def test_noise_injected_demonstrations_record_the_experts_own_actions():
     """--expert-noise: the robot executes the expert's action plus a smooth TCP offset; the frame keeps the action
     the expert chose in the state it saw, so the data holds states off the expert's path and the way back."""
     from dp3_toolkit.collect.scripted import run_expert_episode
-    from dp3_toolkit.collect.tasks import make_task
-    from dp3_toolkit.collect.tasks.base import TaskConfig
+    from dp3_toolkit.collect.sim.tasks import make_task
+    from dp3_toolkit.collect.sim.tasks.base import TaskConfig
 
     task = make_task("lift", "gripper", TaskConfig(render=False))
     clean = run_expert_episode(task, 3)
@@ -100,8 +100,8 @@ def test_scripted_demonstrations_until_the_expert_is_done():
     """--scripted-until done records the expert's whole motion (it keeps lifting past the success threshold) and
     still marks the episode successful; 'success' stops at the instant the detector fires."""
     from dp3_toolkit.collect.scripted import run_expert_episode
-    from dp3_toolkit.collect.tasks import make_task
-    from dp3_toolkit.collect.tasks.base import TaskConfig
+    from dp3_toolkit.collect.sim.tasks import make_task
+    from dp3_toolkit.collect.sim.tasks.base import TaskConfig
 
     short = make_task("lift", "gripper", TaskConfig(render=False, terminate_on_success=True))
     full = make_task("lift", "gripper", TaskConfig(render=False, terminate_on_success=False))
@@ -118,8 +118,8 @@ def test_covering_scenes_spread_over_the_randomization(tmp_path):
     """--scenes cover: the chosen seeds' placements cover the task's randomization better than consecutive seeds
     (a new random scene lies closer, on average, to one of them), and the dataset records those seeds."""
     from dp3_toolkit.collect.scripted import covering_seeds
-    from dp3_toolkit.collect.tasks import make_task
-    from dp3_toolkit.collect.tasks.base import TaskConfig
+    from dp3_toolkit.collect.sim.tasks import make_task
+    from dp3_toolkit.collect.sim.tasks.base import TaskConfig
 
     task = make_task("hand_lift", "allegro", TaskConfig(render=False))
     order = covering_seeds(task, 0, 10)
@@ -152,8 +152,8 @@ def test_spread_scenes_reach_the_ends_of_every_range(tmp_path):
     k-medoids of --scenes cover leave 0.18–0.25 uncovered on these pools) and cover new scenes almost as closely;
     the dataset records those seeds."""
     from dp3_toolkit.collect.scripted import covering_seeds, spread_seeds
-    from dp3_toolkit.collect.tasks import make_task
-    from dp3_toolkit.collect.tasks.base import TaskConfig
+    from dp3_toolkit.collect.sim.tasks import make_task
+    from dp3_toolkit.collect.sim.tasks.base import TaskConfig
 
     for name, robot in (("lift", "gripper"), ("pour", "gripper")):
         task = make_task(name, robot, TaskConfig(render=False))
@@ -361,7 +361,7 @@ def test_browser_hotkeys_and_buttons_through_headless_chromium(tmp_path):
 
 def _landmark_file(path: Path, frames: int = 60) -> np.ndarray:
     """A synthetic operator: fingers closing smoothly, the wrist moving 6 cm toward the camera. Returns the poses."""
-    from dp3_toolkit.collect.robots.allegro import hand_xml
+    from dp3_toolkit.collect.sim.robots.allegro import hand_xml
     from dp3_toolkit.retarget import HandRetargeter, save_landmarks
     from tests.hand_helpers import frames_from_poses
 
@@ -420,8 +420,8 @@ def test_hand_driver_live_path_clutch_and_browser_status(tmp_path):
     from dp3_toolkit.collect.hand_teleop import HandDriver
     from dp3_toolkit.collect.live import LiveCollector
     from dp3_toolkit.collect.recording import dataset_metadata
-    from dp3_toolkit.collect.tasks import make_task
-    from dp3_toolkit.collect.tasks.base import TaskConfig
+    from dp3_toolkit.collect.sim.tasks import make_task
+    from dp3_toolkit.collect.sim.tasks.base import TaskConfig
     from dp3_toolkit.dataset.store import DatasetWriter
     from dp3_toolkit.retarget import LandmarkFile
 

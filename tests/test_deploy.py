@@ -15,7 +15,7 @@ import pytest
 from dp3_toolkit.collect.calibration import Calibration, CharucoBoard
 from dp3_toolkit.collect.recording import EpisodeBuffer
 from dp3_toolkit.collect.robot_io import SimRobot
-from dp3_toolkit.collect.tasks import TaskConfig
+from dp3_toolkit.collect.sim.tasks import TaskConfig
 from dp3_toolkit.dataset.store import open_dataset
 from dp3_toolkit.policy.deploy import Policy
 from dp3_toolkit.policy.errors import DeploymentError

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dp3_toolkit.collect.robots import get_robot
-from dp3_toolkit.collect.robots.allegro import hand_xml
+from dp3_toolkit.collect.sim.robots import get_robot
+from dp3_toolkit.collect.sim.robots.allegro import hand_xml
 from dp3_toolkit.retarget import HandFrame, RetargetConfig, RetargetError, Retargeter, WristMapper
 from dp3_toolkit.retarget.retargeter import EE_NAMES
 from tests.hand_helpers import synthetic_landmarks

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from dp3_toolkit.collect.robots.allegro import hand_xml
+from dp3_toolkit.collect.sim.robots.allegro import hand_xml
 from dp3_toolkit.retarget import ALLEGRO_RIGHT, HandModel, HandModelError, HandRetargeter, RetargetConfig, RetargetError
 from dp3_toolkit.retarget import calibrate_scale, evaluate
 from dp3_toolkit.retarget.metrics import jitter, limit_violations

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dp3_toolkit.collect.robots.allegro import hand_xml
+from dp3_toolkit.collect.sim.robots.allegro import hand_xml
 from dp3_toolkit.retarget import HandRetargeter, LandmarkError, RetargetConfig, check_landmarks, wrist_frame
 from dp3_toolkit.retarget.landmarks import hand_lengths
 from tests.hand_helpers import random_rotation, rigid, synthetic_landmarks

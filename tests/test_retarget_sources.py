@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dp3_toolkit.collect.robots.allegro import hand_xml
+from dp3_toolkit.collect.sim.robots.allegro import hand_xml
 from dp3_toolkit.retarget import (HandFrame, HandRetargeter, LandmarkFile, Retargeter, SourceError, VisionProSource, evaluate,
                       open_source, save_landmarks)
 from dp3_toolkit.retarget.sources import AVP_TO_MEDIAPIPE
@@ -135,7 +135,7 @@ def test_mediapipe_on_the_shared_video(shared, tmp_path):
 
 
 def test_dp3_retarget_cli(tmp_path, hand):
-    from dp3_toolkit.collect.robots.allegro import hand_xml as xml
+    from dp3_toolkit.collect.sim.robots.allegro import hand_xml as xml
 
     lm = synthetic_landmarks(hand, hand.q)
     save_landmarks(tmp_path / "in.npz", [HandFrame(k / 30, lm) for k in range(10)])

@@ -22,7 +22,7 @@ from dp3_toolkit.collect.robot_io.convert import (
 )
 from dp3_toolkit.collect.robot_io.safety import RobotStopped
 from dp3_toolkit.collect.rotations import rotvec_to_matrix
-from dp3_toolkit.collect.tasks import TaskConfig, make_task
+from dp3_toolkit.collect.sim.tasks import TaskConfig, make_task
 
 
 def test_sim_robot_moves_as_the_task_steps():

@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dp3_toolkit.collect.camera import CameraConfig
+from dp3_toolkit.collect.sim.camera import CameraConfig
 from dp3_toolkit.collect.live import LiveCollector
 from dp3_toolkit.collect.recording import dataset_metadata
 from dp3_toolkit.collect.robot_io import SafeRobot, SafetyLimits
-from dp3_toolkit.collect.robot_io.sim_process import ProcessSimRobot
+from dp3_toolkit.collect.sim.sim_process import ProcessSimRobot
 from dp3_toolkit.collect.robot_task import RobotTask
-from dp3_toolkit.collect.tasks import TaskConfig, make_task
+from dp3_toolkit.collect.sim.tasks import TaskConfig, make_task
 from dp3_toolkit.collect.terminal import StatusLine
 from dp3_toolkit.dataset.pointcloud import CropBox
 from dp3_toolkit.dataset.store import DatasetWriter, check_compatible, open_dataset

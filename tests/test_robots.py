@@ -8,7 +8,7 @@ import pytest
 
 from dp3_toolkit import collect
 from dp3_toolkit.collect.errors import RobotModelError, UnknownRobotError
-from dp3_toolkit.collect.robots import allegro, get_robot, gripper, list_robots, panda, robot_from_mjcf
+from dp3_toolkit.collect.sim.robots import allegro, get_robot, gripper, list_robots, panda, robot_from_mjcf
 
 
 def test_registry_lists_builtin_robots():

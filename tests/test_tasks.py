@@ -7,7 +7,7 @@ import pytest
 
 from dp3_toolkit import collect
 from dp3_toolkit.collect.errors import UnknownRobotError, UnknownTaskError, WorkcellError
-from dp3_toolkit.collect.tasks import TASKS, default_task, list_tasks
+from dp3_toolkit.collect.sim.tasks import TASKS, default_task, list_tasks
 
 
 def _rollout(task, seed):

@@ -27,8 +27,8 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
-from dp3_toolkit.collect.robots import get_robot, list_robots
-from dp3_toolkit.collect.scene3d import (
+from dp3_toolkit.collect.sim.robots import get_robot, list_robots
+from dp3_toolkit.collect.sim.scene3d import (
     CloudView,
     MujocoView,
     add_camera_frustum,

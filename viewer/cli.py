@@ -9,7 +9,7 @@ import socket
 import sys
 import threading
 
-from dp3_toolkit.collect._gl import choose_gl_backend
+from dp3_toolkit.collect.sim.gl import choose_gl_backend
 
 choose_gl_backend()
 

@@ -11,6 +11,6 @@ The hardware adapters import their SDK only when chosen (extras ``franka``, ``xa
 
 from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotIOError, RobotState, open_robot
 from dp3_toolkit.collect.robot_io.safety import SafeRobot, SafetyLimits
-from dp3_toolkit.collect.robot_io.sim import SimRobot
+from dp3_toolkit.collect.sim.sim_robot import SimRobot
 
 __all__ = ["RobotIOError", "RobotInterface", "RobotState", "SafeRobot", "SafetyLimits", "SimRobot", "open_robot"]

@@ -80,7 +80,7 @@ def open_robot(spec: str, **kwargs) -> RobotInterface:
     ``franka:HOST``, ``xarm:IP``, ``ur:IP``."""
     kind, _, arg = spec.partition(":")
     if kind == "sim":
-        from dp3_toolkit.collect.robot_io.sim import SimRobot
+        from dp3_toolkit.collect.sim.sim_robot import SimRobot
 
         return SimRobot(robot=arg or "gripper", **kwargs)
     if kind in ("franka", "xarm", "ur"):

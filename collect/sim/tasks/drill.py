@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from dp3_toolkit.collect.tasks.base import Task, WaypointExpert
-from dp3_toolkit.collect.tasks.hand_lift import HAND_CLOSED, HAND_OPEN, claw_palm_position, claw_rotation
+from dp3_toolkit.collect.sim.tasks.base import Task, WaypointExpert
+from dp3_toolkit.collect.sim.tasks.hand_lift import HAND_CLOSED, HAND_OPEN, claw_palm_position, claw_rotation
 
 BARREL_Z = 0.145
 BARREL_R = 0.024

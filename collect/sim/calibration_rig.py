@@ -14,11 +14,11 @@ import math
 import mujoco
 import numpy as np
 from dp3_toolkit.collect.calibration import SETUPS, CharucoBoard
-from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
+from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
 from dp3_toolkit.collect.errors import CalibrationError
 from dp3_toolkit.collect.rotations import rotvec_to_matrix
-from dp3_toolkit.collect.tasks import TaskConfig, make_task
-from dp3_toolkit.collect.tasks.base import ROBOT_PREFIX
+from dp3_toolkit.collect.sim.tasks import TaskConfig, make_task
+from dp3_toolkit.collect.sim.tasks.base import ROBOT_PREFIX
 
 #: The boards the rig carries: small enough to ride on the hand, large enough to fill the wrist camera's view.
 HAND_BOARD = CharucoBoard((6, 5), 0.035, 0.026, "DICT_4X4_50")

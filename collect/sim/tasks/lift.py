@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from dp3_toolkit.collect.rotations import rotvec_to_matrix, yaw_quat
-from dp3_toolkit.collect.tasks.base import Task, WaypointExpert
+from dp3_toolkit.collect.sim.tasks.base import Task, WaypointExpert
 
 HALF = 0.0225
 

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotState
-from dp3_toolkit.collect.tasks import TaskConfig, default_task, make_task
+from dp3_toolkit.collect.sim.tasks import TaskConfig, default_task, make_task
 
 
 class SimRobot(RobotInterface):
@@ -68,7 +68,7 @@ class SimRobot(RobotInterface):
 
     def camera(self):
         """The task camera as a `CameraSource` that renders under the robot's lock (safe beside `realtime`)."""
-        from dp3_toolkit.collect.camera_source import MujocoCameraSource
+        from dp3_toolkit.collect.sim.sim_camera import MujocoCameraSource
 
         robot = self
 

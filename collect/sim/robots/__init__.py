@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from dp3_toolkit.collect.errors import UnknownRobotError
-from dp3_toolkit.collect.robots import allegro, gripper, panda
-from dp3_toolkit.collect.robots.base import Robot, RobotRoles, load_spec
+from dp3_toolkit.collect.sim.robots import allegro, gripper, panda
+from dp3_toolkit.collect.sim.robots.base import Robot, RobotRoles, load_spec
 
 _REGISTRY: dict[str, Robot] = {}
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dp3_toolkit.collect.robots.panda import ToolParts
+from dp3_toolkit.collect.sim.robots.panda import ToolParts
 
 FINGERS: tuple[str, ...] = ("ff", "mf", "rf", "th")
 JOINTS: tuple[str, ...] = tuple(f"{f}j{i}" for f in FINGERS for i in range(4))

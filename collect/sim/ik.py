@@ -11,7 +11,7 @@ import mink
 import mujoco
 import numpy as np
 
-from dp3_toolkit.collect.robots.base import Robot
+from dp3_toolkit.collect.sim.robots.base import Robot
 
 
 class ArmIK:

@@ -16,12 +16,12 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import mujoco
 import numpy as np
 
-from dp3_toolkit.collect.camera import CameraConfig, DepthCamera
+from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
 from dp3_toolkit.collect.camera_source import CameraSource, camera_metadata, frame_points as _frame_points
 from dp3_toolkit.collect.errors import CalibrationError, CameraSourceError, UnknownTaskError, WorkcellError
-from dp3_toolkit.collect.ik import ArmIK
+from dp3_toolkit.collect.sim.ik import ArmIK
 from dp3_toolkit.dataset.pointcloud import PROCESSING_KEY, CropBox, PointCloudConfig, PointCloudProcessor
-from dp3_toolkit.collect.robots import Robot, get_robot
+from dp3_toolkit.collect.sim.robots import Robot, get_robot
 from dp3_toolkit.collect.rotations import look_at_xyaxes, matrix_to_rotvec, rotvec_to_matrix
 
 if TYPE_CHECKING:

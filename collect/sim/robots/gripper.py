@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dp3_toolkit.collect.robots.panda import ToolParts
+from dp3_toolkit.collect.sim.robots.panda import ToolParts
 
 #: Mount rotation on the flange (−45° about z, as on the real Franka Hand) and the TCP offset along the flange axis.
 MOUNT_QUAT: tuple[float, float, float, float] = (0.9238795, 0.0, 0.0, -0.3826834)

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from dp3_toolkit.collect.errors import UnknownTaskError
-from dp3_toolkit.collect.robots import Robot, get_robot
-from dp3_toolkit.collect.tasks.base import Expert, Task, TaskConfig, WaypointExpert
-from dp3_toolkit.collect.tasks.drill import Drill
-from dp3_toolkit.collect.tasks.hand_lift import HandLift
-from dp3_toolkit.collect.tasks.lift import Lift
-from dp3_toolkit.collect.tasks.pour import Pour
+from dp3_toolkit.collect.sim.robots import Robot, get_robot
+from dp3_toolkit.collect.sim.tasks.base import Expert, Task, TaskConfig, WaypointExpert
+from dp3_toolkit.collect.sim.tasks.drill import Drill
+from dp3_toolkit.collect.sim.tasks.hand_lift import HandLift
+from dp3_toolkit.collect.sim.tasks.lift import Lift
+from dp3_toolkit.collect.sim.tasks.pour import Pour
 
 TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (Lift, Pour, HandLift, Drill)}
 DEFAULT_TASK: dict[str, str] = {"gripper": "lift", "allegro": "hand_lift"}

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dp3_toolkit.collect.tasks.base import Task, WaypointExpert
+from dp3_toolkit.collect.sim.tasks.base import Task, WaypointExpert
 
 CAN_R = 0.025
 CAN_H = 0.06  # half height

@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from dp3_toolkit.collect.rotations import rotvec_to_matrix
-from dp3_toolkit.collect.tasks.base import Task, WaypointExpert
-from dp3_toolkit.collect.tasks.lift import top_down
+from dp3_toolkit.collect.sim.tasks.base import Task, WaypointExpert
+from dp3_toolkit.collect.sim.tasks.lift import top_down
 
 BOWL_R = 0.055
 WALL_T = 0.004  # half thickness

@@ -20,11 +20,11 @@ TIMEOUT = 5.0  # s without an answer: the robot process is considered gone
 
 
 def _serve(conn, robot: str, task: str | None, config, seed: int) -> None:
-    from dp3_toolkit.collect._gl import choose_gl_backend
+    from dp3_toolkit.collect.sim.gl import choose_gl_backend
 
     choose_gl_backend()
-    from dp3_toolkit.collect.robot_io.sim import SimRobot
-    from dp3_toolkit.collect.tasks import TaskConfig
+    from dp3_toolkit.collect.sim.sim_robot import SimRobot
+    from dp3_toolkit.collect.sim.tasks import TaskConfig
 
     sim = SimRobot(robot, task, seed=seed, config=config or TaskConfig(), realtime=True)
     camera = sim.camera() if sim.task.camera is not None else None
