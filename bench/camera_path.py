@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from dp3_toolkit import collect
 from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
-from dp3_toolkit.collect.camera_source import frame_cloud
-from dp3_toolkit.collect.realsense import (RealSenseConfig, RealSenseSource, StreamIntrinsics, align_depth_to_color,
+from dp3_toolkit.collect.hardware.camera_source import frame_cloud
+from dp3_toolkit.collect.hardware.realsense import (RealSenseConfig, RealSenseSource, StreamIntrinsics, align_depth_to_color,
                                           rays)
 from dp3_toolkit.dataset.pointcloud import PointCloudConfig, PointCloudProcessor
 from realsense_helpers import intrinsics, write_recording

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dp3_toolkit.collect.robot_io import SimRobot
+from dp3_toolkit.collect.sim import SimRobot
 from dp3_toolkit.policy.deploy import Policy
 from dp3_toolkit.policy.evaluate import make_eval_task
 from dp3_toolkit.policy.robot_loop import RobotRunner

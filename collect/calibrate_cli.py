@@ -24,7 +24,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from dp3_toolkit.collect.calibration import (
+from dp3_toolkit.collect.hardware.calibration import (
     MIN_POSES,
     BoardView,
     Calibration,
@@ -221,7 +221,7 @@ def _solve(args: argparse.Namespace) -> int:
 
 
 def _capture(args: argparse.Namespace) -> int:
-    from dp3_toolkit.collect.camera_source import open_camera
+    from dp3_toolkit.collect.hardware.cameras import open_camera
 
     setup = args.setup.replace("-", "_")
     rig = None
@@ -234,7 +234,7 @@ def _capture(args: argparse.Namespace) -> int:
     else:
         if args.camera == "sim":
             raise CalibrationError("--camera sim is the simulated rig's camera; it needs --robot sim")
-        from dp3_toolkit.collect.robot_io import open_robot
+        from dp3_toolkit.collect.connect import open_robot
 
         board, operator = _parse_board(args), None
         robot = open_robot(args.robot)
@@ -316,7 +316,7 @@ class _RigRobot:
         self.rig = rig
 
     def state(self):
-        from dp3_toolkit.collect.robot_io import RobotState
+        from dp3_toolkit.collect.hardware.robot_io import RobotState
 
         T = self.rig.flange_pose()
         return RobotState(0.0, np.zeros(0), T[:3, 3], T[:3, :3], np.zeros(0))
@@ -334,7 +334,7 @@ class _RigCamera:
         self.rig = rig
 
     def read(self):
-        from dp3_toolkit.collect.camera_source import CameraFrame
+        from dp3_toolkit.collect.hardware.camera_source import CameraFrame
 
         r = self.rig
         return CameraFrame(r.camera.render_depth(r.data), r.intrinsics, 0.0, r.render(), None)

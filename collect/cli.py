@@ -220,7 +220,8 @@ def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resu
 
 def _run_interface(args: argparse.Namespace) -> int:
     """Teleop of a robot behind the robot interface (a real arm, or the simulated workcell in its own process)."""
-    from dp3_toolkit.collect.robot_io import SafeRobot, SafetyLimits, open_robot
+    from dp3_toolkit.collect.connect import open_robot
+    from dp3_toolkit.collect.hardware.robot_io import SafeRobot, SafetyLimits
     from dp3_toolkit.collect.robot_task import RobotTask
     from dp3_toolkit.dataset.pointcloud import CropBox
 
@@ -304,8 +305,8 @@ def _interface_camera(args, robot, sim: bool):
     """The camera, how its frames are placed in the base frame, and the calibration (None for the sim camera)."""
     if args.camera == "sim":
         return robot.camera(), None, None
-    from dp3_toolkit.collect.calibration import Calibration
-    from dp3_toolkit.collect.camera_source import open_camera
+    from dp3_toolkit.collect.hardware.calibration import Calibration
+    from dp3_toolkit.collect.hardware.cameras import open_camera
     from dp3_toolkit.collect.errors import CalibrationError
 
     cal = Calibration.load(args.calibration)

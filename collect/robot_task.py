@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 
 from dp3_toolkit.collect.sim.camera import CameraConfig
-from dp3_toolkit.collect.camera_source import CameraFrame, CameraSource, camera_metadata, frame_points
+from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource, camera_metadata, frame_points
 from dp3_toolkit.collect.errors import CameraSourceError, WorkcellError
-from dp3_toolkit.collect.robot_io.base import RobotIOError, RobotState
-from dp3_toolkit.collect.robot_io.safety import SafeRobot
+from dp3_toolkit.collect.hardware.robot_io.base import RobotIOError, RobotState
+from dp3_toolkit.collect.hardware.robot_io.safety import SafeRobot
 from dp3_toolkit.collect.rotations import matrix_to_rotvec, rotvec_to_matrix
 from dp3_toolkit.collect.sim.tasks.base import TaskConfig
 from dp3_toolkit.dataset.pointcloud import PROCESSING_KEY, CropBox, PointCloudConfig, PointCloudProcessor

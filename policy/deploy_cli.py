@@ -71,7 +71,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from dp3_toolkit.collect.robot_io import SafeRobot, SafetyLimits, SimRobot, open_robot
+    from dp3_toolkit.collect.connect import open_robot
+    from dp3_toolkit.collect.hardware.robot_io import SafeRobot, SafetyLimits
+    from dp3_toolkit.collect.sim import SimRobot
     from dp3_toolkit.policy.deploy import Policy
     from dp3_toolkit.policy.errors import DeploymentError
     from dp3_toolkit.policy.evaluate import check_task, make_eval_task, wilson_interval
@@ -203,8 +205,8 @@ def _run(args: argparse.Namespace) -> int:
 
 def _camera(args, robot, policy, sim: bool):
     """The camera source and how its frames are placed in the base frame; refuses what training did not see."""
-    from dp3_toolkit.collect.calibration import Calibration
-    from dp3_toolkit.collect.camera_source import open_camera
+    from dp3_toolkit.collect.hardware.calibration import Calibration
+    from dp3_toolkit.collect.hardware.cameras import open_camera
     from dp3_toolkit.policy.errors import DeploymentError
 
     if args.camera == "sim":

@@ -18,9 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from dp3_toolkit.collect.camera_source import CameraSource, frame_points
+from dp3_toolkit.collect.hardware.camera_source import CameraSource, frame_points
 from dp3_toolkit.collect.errors import CameraSourceError
-from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotIOError, RobotState
+from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotIOError, RobotState
 from dp3_toolkit.collect.rotations import matrix_to_rotvec, rotvec_to_matrix
 from dp3_toolkit.policy.deploy import Policy
 from dp3_toolkit.policy.errors import DeploymentError

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dp3_toolkit.collect.calibration import (
+from dp3_toolkit.collect.hardware.calibration import (
     Calibration,
     CharucoBoard,
     detect_board,

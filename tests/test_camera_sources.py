@@ -12,10 +12,12 @@ from pathlib import Path
 import numpy as np
 import pyrealsense2 as rs
 import pytest
-from dp3_toolkit.collect.camera_source import CameraFrame, McapCameraSource, frame_cloud, open_camera
+from dp3_toolkit.collect.hardware.camera_source import CameraFrame, frame_cloud
+from dp3_toolkit.collect.hardware.cameras import open_camera
+from dp3_toolkit.collect.hardware.mcap_camera import McapCameraSource
 from dp3_toolkit.collect.errors import CameraSourceError
 from dp3_toolkit.collect.sim.sim_camera import MujocoCameraSource
-from dp3_toolkit.collect.realsense import (
+from dp3_toolkit.collect.hardware.realsense import (
     RealSenseConfig,
     RealSenseSource,
     StreamIntrinsics,

@@ -10,9 +10,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from dp3_toolkit.collect.calibration import Calibration, CharucoBoard
-from dp3_toolkit.collect.camera_source import frame_cloud
-from dp3_toolkit.collect.realsense import RealSenseSource, StreamIntrinsics, rays
+from dp3_toolkit.collect.hardware.calibration import Calibration, CharucoBoard
+from dp3_toolkit.collect.hardware.camera_source import frame_cloud
+from dp3_toolkit.collect.hardware.realsense import RealSenseSource, StreamIntrinsics, rays
 from dp3_toolkit.dataset.pointcloud import PointCloudProcessor, processing_from_attrs
 from dp3_toolkit.dataset.store import open_dataset
 from realsense_helpers import intrinsics, write_recording

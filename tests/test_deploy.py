@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dp3_toolkit.collect.calibration import Calibration, CharucoBoard
+from dp3_toolkit.collect.hardware.calibration import Calibration, CharucoBoard
 from dp3_toolkit.collect.recording import EpisodeBuffer
-from dp3_toolkit.collect.robot_io import SimRobot
+from dp3_toolkit.collect.sim import SimRobot
 from dp3_toolkit.collect.sim.tasks import TaskConfig
 from dp3_toolkit.dataset.store import open_dataset
 from dp3_toolkit.policy.deploy import Policy
@@ -82,7 +82,7 @@ def test_deploy_refusals(checkpoint, tmp_path, capsys):
     p = deploy("--robot", "sim", "--camera", "realsense-file:/nowhere.db3")
     assert p.returncode == 1 and "needs --calibration FILE" in p.stderr
     # A camera whose intrinsics are not the training data's: the recording's 64×48 stream against the sim's 84×84.
-    from dp3_toolkit.collect.realsense import StreamIntrinsics
+    from dp3_toolkit.collect.hardware.realsense import StreamIntrinsics
     from test_collect_camera import COLOR, make_recording
 
     rec = make_recording(tmp_path, 5)

@@ -9,8 +9,10 @@ import time
 
 import numpy as np
 import pytest
-from dp3_toolkit.collect.robot_io import RobotIOError, SafeRobot, SafetyLimits, SimRobot, open_robot
-from dp3_toolkit.collect.robot_io.convert import (
+from dp3_toolkit.collect.connect import open_robot
+from dp3_toolkit.collect.hardware.robot_io import RobotIOError, SafeRobot, SafetyLimits
+from dp3_toolkit.collect.sim import SimRobot
+from dp3_toolkit.collect.hardware.robot_io.convert import (
     XARM_GRIPPER_PULSES_PER_M,
     from_ur,
     from_xarm_aa,
@@ -20,7 +22,7 @@ from dp3_toolkit.collect.robot_io.convert import (
     to_ur,
     to_xarm_aa,
 )
-from dp3_toolkit.collect.robot_io.safety import RobotStopped
+from dp3_toolkit.collect.hardware.robot_io.safety import RobotStopped
 from dp3_toolkit.collect.rotations import rotvec_to_matrix
 from dp3_toolkit.collect.sim.tasks import TaskConfig, make_task
 

@@ -16,7 +16,7 @@ import pytest
 from dp3_toolkit.collect.sim.camera import CameraConfig
 from dp3_toolkit.collect.live import LiveCollector
 from dp3_toolkit.collect.recording import dataset_metadata
-from dp3_toolkit.collect.robot_io import SafeRobot, SafetyLimits
+from dp3_toolkit.collect.hardware.robot_io import SafeRobot, SafetyLimits
 from dp3_toolkit.collect.sim.sim_process import ProcessSimRobot
 from dp3_toolkit.collect.robot_task import RobotTask
 from dp3_toolkit.collect.sim.tasks import TaskConfig, make_task

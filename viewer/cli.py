@@ -63,7 +63,7 @@ def serve(path: str, host: str = "127.0.0.1", port: int = 8080, storage_options:
     planner = load_policy(policy, ds) if policy else None
     cal = None
     if calibration:
-        from dp3_toolkit.collect.calibration import Calibration
+        from dp3_toolkit.collect.hardware.calibration import Calibration
         from dp3_toolkit.collect.errors import CalibrationError
 
         try:

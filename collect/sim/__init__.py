@@ -16,7 +16,8 @@ choose_gl_backend()
 
 from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera  # noqa: E402
 from dp3_toolkit.collect.sim.robots import Robot, get_robot, list_robots, register_robot  # noqa: E402
+from dp3_toolkit.collect.sim.sim_robot import SimRobot  # noqa: E402
 from dp3_toolkit.collect.sim.tasks import Task, TaskConfig, default_task, list_tasks, make_task  # noqa: E402
 
-__all__ = ["CameraConfig", "DepthCamera", "Robot", "Task", "TaskConfig", "choose_gl_backend", "default_task",
+__all__ = ["CameraConfig", "DepthCamera", "Robot", "SimRobot", "Task", "TaskConfig", "choose_gl_backend", "default_task",
            "get_robot", "list_robots", "list_tasks", "make_task", "register_robot"]

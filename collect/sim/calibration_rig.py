@@ -13,7 +13,7 @@ import math
 
 import mujoco
 import numpy as np
-from dp3_toolkit.collect.calibration import SETUPS, CharucoBoard
+from dp3_toolkit.collect.hardware.calibration import SETUPS, CharucoBoard
 from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
 from dp3_toolkit.collect.errors import CalibrationError
 from dp3_toolkit.collect.rotations import rotvec_to_matrix

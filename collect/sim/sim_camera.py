@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from dp3_toolkit.collect.camera_source import CameraFrame, CameraSource
+from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource
 from dp3_toolkit.collect.errors import CameraSourceError
 
 

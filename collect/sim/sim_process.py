@@ -13,8 +13,8 @@ import threading
 from typing import Any
 
 import numpy as np
-from dp3_toolkit.collect.camera_source import CameraFrame, CameraSource
-from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotIOError, RobotState
+from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource
+from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotIOError, RobotState
 
 TIMEOUT = 5.0  # s without an answer: the robot process is considered gone
 

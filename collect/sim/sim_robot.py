@@ -13,7 +13,7 @@ import threading
 import time
 
 import numpy as np
-from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotState
+from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotState
 from dp3_toolkit.collect.sim.tasks import TaskConfig, default_task, make_task
 
 

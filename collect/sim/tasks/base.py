@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
-from dp3_toolkit.collect.camera_source import CameraSource, camera_metadata, frame_points as _frame_points
+from dp3_toolkit.collect.hardware.camera_source import CameraSource, camera_metadata, frame_points as _frame_points
 from dp3_toolkit.collect.errors import CalibrationError, CameraSourceError, UnknownTaskError, WorkcellError
 from dp3_toolkit.collect.sim.ik import ArmIK
 from dp3_toolkit.dataset.pointcloud import PROCESSING_KEY, CropBox, PointCloudConfig, PointCloudProcessor
@@ -25,7 +25,7 @@ from dp3_toolkit.collect.sim.robots import Robot, get_robot
 from dp3_toolkit.collect.rotations import look_at_xyaxes, matrix_to_rotvec, rotvec_to_matrix
 
 if TYPE_CHECKING:
-    from dp3_toolkit.collect.calibration import Calibration
+    from dp3_toolkit.collect.hardware.calibration import Calibration
 
 ROBOT_PREFIX = "robot/"
 
@@ -48,7 +48,7 @@ class TaskConfig:
     physics_dt: float = 0.002
     render: bool = True
     terminate_on_success: bool = True
-    #: A real camera instead of the simulated one (`camera_source.open_camera`: ``realsense``, ``realsense:SERIAL``,
+    #: A real camera instead of the simulated one (`hardware.cameras.open_camera`: ``realsense``, ``realsense:SERIAL``,
     #: ``realsense-file:PATH``), placed in the base frame by ``calibration`` (a dp3-calibrate file).
     camera_source: str | None = None
     calibration: str | None = None
@@ -303,8 +303,8 @@ class Task(ABC):
 
     # ---- a real camera ------------------------------------------------------------------------------------------
     def _open_external(self) -> None:
-        from dp3_toolkit.collect.calibration import Calibration
-        from dp3_toolkit.collect.camera_source import open_camera
+        from dp3_toolkit.collect.hardware.calibration import Calibration
+        from dp3_toolkit.collect.hardware.cameras import open_camera
 
         cal = Calibration.load(self.config.calibration)
         fixed = cal.camera_to_base() if cal.setup == "eye_to_hand" else None

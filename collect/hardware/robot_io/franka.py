@@ -9,8 +9,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotIOError, RobotState
-from dp3_toolkit.collect.robot_io.convert import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotIOError, RobotState
+from dp3_toolkit.collect.hardware.robot_io.convert import matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
 
 class FrankaRobot(RobotInterface):

@@ -8,8 +8,8 @@ over RTDE; a gripper (e.g. Robotiq over its URCap) is not driven yet, and tool c
 from __future__ import annotations
 
 import numpy as np
-from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotIOError, RobotState
-from dp3_toolkit.collect.robot_io.convert import from_ur, to_ur
+from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotIOError, RobotState
+from dp3_toolkit.collect.hardware.robot_io.convert import from_ur, to_ur
 
 
 class URRobot(RobotInterface):

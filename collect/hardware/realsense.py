@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from dp3_toolkit.collect.camera_source import CameraFrame, CameraSource
+from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource
 from dp3_toolkit.collect.errors import CameraSourceError
 
 FILTERS = ("decimation", "threshold", "spatial", "temporal", "hole_filling")

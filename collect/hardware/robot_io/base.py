@@ -73,24 +73,3 @@ class RobotInterface(ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def open_robot(spec: str, **kwargs) -> RobotInterface:
-    """A robot from a ``--robot`` value: ``sim`` / ``sim:ROBOT`` (the MuJoCo workcell, ROBOT gripper or allegro),
-    ``franka:HOST``, ``xarm:IP``, ``ur:IP``."""
-    kind, _, arg = spec.partition(":")
-    if kind == "sim":
-        from dp3_toolkit.collect.sim.sim_robot import SimRobot
-
-        return SimRobot(robot=arg or "gripper", **kwargs)
-    if kind in ("franka", "xarm", "ur"):
-        if not arg:
-            raise RobotIOError(f"--robot {kind}:ADDRESS needs the robot's address (e.g. {kind}:172.16.0.2)")
-        if kind == "franka":
-            from dp3_toolkit.collect.robot_io.franka import FrankaRobot as cls
-        elif kind == "xarm":
-            from dp3_toolkit.collect.robot_io.xarm import XArmRobot as cls
-        else:
-            from dp3_toolkit.collect.robot_io.ur import URRobot as cls
-        return cls(arg, **kwargs)
-    raise RobotIOError(f"unknown robot {spec!r}: use sim, sim:allegro, franka:HOST, xarm:IP or ur:IP")

@@ -5,14 +5,13 @@ A `CameraFrame` holds metric z-depth (0 = no return), the OpenCV intrinsics of t
 in (the colour stream's once depth is aligned to colour), optional RGB on the same pixel grid, a timestamp in
 seconds and, when known, the camera-to-base extrinsics (OpenCV axes). Every source's clouds go through
 `dataset.pointcloud` (crop, voxel, outliers, FPS) exactly like the simulator's, so a dataset's
-``point_cloud_processing`` record means the same thing whatever recorded it. The RealSense source is in
-`collect/realsense.py` (imported only when chosen).
+``point_cloud_processing`` record means the same thing whatever recorded it. The sources are `realsense`,
+`mcap_camera` and, in the workcell, `sim.sim_camera`; `cameras.open_camera` picks one from a ``--camera`` value.
 """
 
 from __future__ import annotations
 
 import functools
-import os
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -164,81 +163,3 @@ def _world_rays(ray: np.ndarray, T: np.ndarray) -> np.ndarray:
         hit = (ray, np.ascontiguousarray((r @ T[:3, :3].T).T, np.float32))
         _WORLD_RAYS[key] = hit
     return hit[1]
-
-
-#: The RealSense ROS 2 wrapper's colour-aligned depth and its camera info.
-MCAP_DEFAULT_TOPICS = ("/camera/camera/aligned_depth_to_color/image_raw",
-                       "/camera/camera/aligned_depth_to_color/camera_info")
-
-
-class McapCameraSource(CameraSource):
-    """Depth (and optional colour) from a ROS 2 MCAP recording: ``sensor_msgs/Image`` depth (16UC1 mm or 32FC1 m)
-    with its ``sensor_msgs/CameraInfo`` — the decoding `dp3-dataset import` uses."""
-
-    def __init__(self, path: str | os.PathLike, depth_topic: str, camera_info_topic: str,
-                 color_topic: str | None = None, extrinsics: np.ndarray | None = None) -> None:
-        from dp3_toolkit.dataset.mcap_import import McapImportError, TopicMap, decode_image, read_ros2
-
-        topics = {"depth": depth_topic, "camera_info": camera_info_topic}
-        if color_topic:
-            topics["rgb"] = color_topic
-        try:
-            streams = read_ros2(path, TopicMap(topics=topics))
-        except McapImportError as exc:
-            raise CameraSourceError(str(exc)) from None
-        for k, msgs in streams.items():
-            if not msgs:
-                raise CameraSourceError(f"{path}: no messages on {topics[k]!r} ({k}); it is not a depth recording "
-                                        f"with these topics")
-        info = streams["camera_info"][0][1]
-        self._K = np.asarray(info.k, float).reshape(3, 3)
-        self._depth = streams["depth"]
-        self._color = streams.get("rgb", [])
-        self._decode = decode_image
-        self._where = str(path)
-        self._extrinsics = None if extrinsics is None else np.asarray(extrinsics, float)
-        self._i = 0
-        self.info = {"kind": "mcap", "path": str(path), "topics": topics, "width": int(info.width),
-                     "height": int(info.height), "distortion_model": str(getattr(info, "distortion_model", ""))}
-
-    def _read(self) -> CameraFrame | None:
-        if self._i >= len(self._depth):
-            return None
-        stamp, msg = self._depth[self._i]
-        depth = self._decode(msg, f"{self._where} depth")
-        color = None
-        if self._color:  # the colour image nearest in time
-            j = int(np.argmin([abs(s - stamp) for s, _ in self._color]))
-            color = self._decode(self._color[j][1], f"{self._where} rgb")
-            if color.shape[:2] != depth.shape:
-                raise CameraSourceError(f"{self._where}: colour {color.shape[:2]} and depth {depth.shape} images are "
-                                        f"not on one pixel grid (register depth to colour when recording)")
-        frame = CameraFrame(depth, self._K, stamp / 1e9, color, self._extrinsics, self._i)
-        self._i += 1
-        return frame
-
-
-def open_camera(spec: str, extrinsics: np.ndarray | None = None, filters: tuple[str, ...] = (),
-                align_to_color: bool = True) -> CameraSource:
-    """A source from a ``--camera`` value: ``realsense`` (the first connected camera), ``realsense:SERIAL``,
-    ``realsense-file:PATH`` (a recording played back), or ``mcap:PATH[,DEPTH_TOPIC,INFO_TOPIC[,COLOR_TOPIC]]`` (a
-    ROS 2 recording; the topics default to the RealSense ROS 2 wrapper's aligned-depth ones)."""
-    kind, _, arg = spec.partition(":")
-    if kind == "mcap":
-        path, *topics = arg.split(",")
-        if not path or len(topics) not in (0, 2, 3):
-            raise CameraSourceError(f"--camera {spec!r}: write mcap:PATH or mcap:PATH,DEPTH_TOPIC,INFO_TOPIC[,COLOR_TOPIC]")
-        if not topics:
-            topics = list(MCAP_DEFAULT_TOPICS)
-        return McapCameraSource(path, topics[0], topics[1], topics[2] if len(topics) > 2 else None, extrinsics)
-    if kind in ("realsense", "realsense-file"):
-        from dp3_toolkit.collect.realsense import RealSenseConfig, RealSenseSource
-
-        config = RealSenseConfig(filters=tuple(filters), align_to_color=align_to_color)
-        if kind == "realsense-file":
-            if not arg:
-                raise CameraSourceError("--camera realsense-file:PATH needs the recording's path")
-            return RealSenseSource.open_recording(arg, config, extrinsics=extrinsics)
-        return RealSenseSource.open_device(arg or None, config, extrinsics=extrinsics)
-    raise CameraSourceError(f"unknown camera {spec!r}: use sim, realsense, realsense:SERIAL, realsense-file:PATH or "
-                            f"mcap:PATH")

@@ -10,8 +10,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotIOError, RobotState
-from dp3_toolkit.collect.robot_io.convert import XARM_GRIPPER_PULSES_PER_M, from_xarm_aa, to_xarm_aa
+from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotIOError, RobotState
+from dp3_toolkit.collect.hardware.robot_io.convert import XARM_GRIPPER_PULSES_PER_M, from_xarm_aa, to_xarm_aa
 
 
 def check(result, what: str):

@@ -22,7 +22,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from dp3_toolkit.collect.robot_io.base import RobotInterface, RobotIOError, RobotState
+from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotIOError, RobotState
 from dp3_toolkit.collect.rotations import matrix_to_rotvec, rotvec_to_matrix
 
 
