@@ -7,17 +7,36 @@ rig (`calibration_rig`), and the workcell behind the hardware interfaces — `Si
 It may import `dp3_toolkit.dataset`, `collect.errors`, `collect.rotations` and `collect.hardware` (the interfaces
 it implements, and a real camera a task can observe through); nothing here imports the recording front-ends at
 `collect/`'s root, `retarget`, `policy` or `viewer`. The OpenGL back-end is chosen on import, before anything here
-imports ``mujoco``.
+imports ``mujoco``; the names below are imported on first use.
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 from dp3_toolkit.collect.sim.gl import choose_gl_backend
 
 choose_gl_backend()
 
-from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera  # noqa: E402
-from dp3_toolkit.collect.sim.robots import Robot, get_robot, list_robots, register_robot  # noqa: E402
-from dp3_toolkit.collect.sim.sim_robot import SimRobot  # noqa: E402
-from dp3_toolkit.collect.sim.tasks import Task, TaskConfig, default_task, list_tasks, make_task  # noqa: E402
+if TYPE_CHECKING:
+    from dp3_toolkit.collect.sim.camera import CameraConfig, DepthCamera
+    from dp3_toolkit.collect.sim.robots import Robot, get_robot, list_robots, register_robot
+    from dp3_toolkit.collect.sim.sim_robot import SimRobot
+    from dp3_toolkit.collect.sim.tasks import Task, TaskConfig, default_task, list_tasks, make_task
 
-__all__ = ["CameraConfig", "DepthCamera", "Robot", "SimRobot", "Task", "TaskConfig", "choose_gl_backend", "default_task",
-           "get_robot", "list_robots", "list_tasks", "make_task", "register_robot"]
+_EXPORTS = {
+    **dict.fromkeys(("CameraConfig", "DepthCamera"), "dp3_toolkit.collect.sim.camera"),
+    **dict.fromkeys(("Robot", "get_robot", "list_robots", "register_robot"), "dp3_toolkit.collect.sim.robots"),
+    "SimRobot": "dp3_toolkit.collect.sim.sim_robot",
+    **dict.fromkeys(("Task", "TaskConfig", "default_task", "list_tasks", "make_task"), "dp3_toolkit.collect.sim.tasks"),
+}
+__all__ = ["choose_gl_backend", *sorted(_EXPORTS)]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
