@@ -45,6 +45,18 @@ def test_a_skip_passes_locally_with_its_reason_and_fails_under_ci(tmp_path):
     assert "a skip in CI is a failure" in ci.stdout and "test_skips: " in ci.stdout
 
 
+def test_under_xdist_a_skip_and_a_stray_deselection_still_fail_under_ci(tmp_path):
+    """The README's suite runs on two pytest-xdist workers: the workers collect and deselect, the controller
+    reports, and both guards still hold there."""
+    ci = run(tmp_path, "-rs", "-m", "not slow", "-n", "2", ci=True)
+    assert ci.returncode == 1 and "a skip in CI is a failure" in ci.stdout and "test_skips: " in ci.stdout, ci.stdout
+    filtered = run(tmp_path, "-m", "slow or not slow", "-k", "not test_skips and not test_runs", "-n", "2", ci=True)
+    assert filtered.returncode == 1 and "deselected that no CI run covers" in filtered.stdout, filtered.stdout
+    assert "test_runs" in filtered.stdout
+    halves = run(tmp_path, "-m", "slow", "-n", "2", ci=True)
+    assert halves.returncode == 0, halves.stdout
+
+
 def test_the_two_ci_halves_may_deselect_each_other_but_nothing_else(tmp_path):
     slow = run(tmp_path, "-m", "slow", ci=True)  # deselects the two fast tests: the other half runs them
     assert slow.returncode == 0, slow.stdout

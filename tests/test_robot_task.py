@@ -110,9 +110,10 @@ def test_safety_layer_clamps_what_teleop_records(tmp_path, process_robot):
     lc.handle("discard")
 
 
-def test_without_a_detector_saving_is_the_operators_verdict(tmp_path, process_robot):
+def test_without_a_detector_saving_is_the_operators_verdict(tmp_path, process_robot, monkeypatch):
     """Hardware has no success detector: Enter saves the episode as successful; the status line says so; reset
     drives the arm back to where the session started."""
+    monkeypatch.setenv("COLUMNS", "200")  # the status line is cut to the terminal's width, whatever runs the test
     task = _task(process_robot, detector=False)
     task.reset_scene = None  # as on hardware: the operator re-arranges the scene
     start = task.safe.state().tcp_position.copy()

@@ -29,12 +29,9 @@ FAST = ["--batch-size", "16", "--eval-episodes", "0", "--threads", "1"]
 
 
 @pytest.fixture(scope="module")
-def lift(tmp_path_factory):
-    out = tmp_path_factory.mktemp("train") / "lift.zarr"
-    r = subprocess.run([str(BIN / "dp3-collect"), "--source", "scripted", "--episodes", "2", "--out", str(out),
-                        "--no-mcap", "--num-points", "128"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    return out
+def lift(lift_demos):
+    """Two recorded lift demos with 128 points (shared by the session; tests copy it before changing it)."""
+    return lift_demos
 
 
 def _train(*args, timeout=600):
@@ -159,10 +156,9 @@ def test_refusals(lift, tmp_path, capsys):
     assert r.returncode == 1 and "no such checkpoint" in r.stderr
 
 
-def test_eval_cli_workers_video_and_onnx(lift, tmp_path):
+def test_eval_cli_workers_video_and_onnx(lift_run, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="onnxruntime is in the test extra (.ci/setup.sh --test)")
-    run = tmp_path / "run"
-    assert _train(str(lift), "--out", str(run), "--steps", "5", *FAST).returncode == 0
+    run = lift_run[1].parent  # the session's trained checkpoint
     out = tmp_path / "eval.json"
     video = tmp_path / "ep.mp4"
     r = subprocess.run([str(BIN / "dp3-eval"), str(run / "latest.pt"), "--episodes", "2", "--workers", "2",
