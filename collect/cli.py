@@ -7,6 +7,8 @@ Examples::
     dp3-collect --robot allegro --task drill --source scripted --workers 2
     dp3-collect --robot allegro --hand-source webcam:0                   # hand tracking, browser view
     dp3-collect --robot allegro --hand-source video:hand.mp4 --no-browser --keep-failures   # headless replay
+    dp3-collect --robot gripper --source spacemouse                      # a 3Dconnexion SpaceMouse
+    dp3-collect --robot sim:gripper --source gamepad --frame tool         # an Xbox / PlayStation pad
     dp3-collect --robot franka:172.16.0.2 --camera realsense --calibration calib.json --no-browser
                 --workspace 0.3 -0.3 0.02 0.75 0.3 0.5 --task pick_cube   # a real arm, over SSH
     dp3-collect --robot sim:gripper --no-browser      # the workcell in its own real-time process, as a real arm
@@ -42,15 +44,17 @@ from dp3_toolkit.dataset.store import DatasetWriter, open_dataset  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="dp3-collect", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = argparse.ArgumentParser(prog="dp3-collect", description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                                 epilog=device_help())
     ap.add_argument("--robot", default="gripper",
                     help=f"robot: {', '.join(list_robots())} (the simulated task, default gripper), or through the "
                          f"robot interface: sim[:ROBOT] (the workcell in its own real-time process), franka:HOST, "
                          f"xarm:IP, ur:IP")
     ap.add_argument("--task", help="task (default: the robot's short task: lift for gripper, hand_lift for allegro)")
     ap.add_argument("--out", help="dataset path (default data/<task>.zarr); an existing dataset is appended to")
-    ap.add_argument("--source", choices=("keyboard", "hand", "scripted"),
-                    help="who drives the robot (default: keyboard for gripper, hand for allegro)")
+    ap.add_argument("--source", choices=("keyboard", "hand", "scripted", "spacemouse", "gamepad"),
+                    help="who drives the robot (default: keyboard for gripper, hand for allegro); spacemouse and "
+                         "gamepad: a 6-DoF teleop device (buttons below), the keyboard keys still work beside it")
     ap.add_argument("--episodes", type=int, help="episodes to save (scripted: default 10; teleop: until quit)")
     ap.add_argument("--seed", type=int, help="first scene seed (default 0, or after the dataset's last seed)")
     ap.add_argument("--control-hz", type=float, default=10.0)
@@ -96,7 +100,42 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--crop", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                     help="real arms: the point-cloud crop box (m, base frame; default: --workspace)")
     ap.add_argument("--max-speed", type=float, default=0.25, help="robot interface: TCP speed limit (m/s)")
+    dev = ap.add_argument_group("teleop device (--source spacemouse | gamepad)")
+    dev.add_argument("--device", default="auto",
+                     help="auto (the first one connected, default), its path (/dev/hidrawN for a SpaceMouse, "
+                          "/dev/input/eventN for a gamepad), or file:PATH (a recorded report stream, replayed)")
+    dev.add_argument("--device-log", metavar="PATH", help="write the live device's raw reports to a stream file")
+    dev.add_argument("--frame", choices=("base", "tool"), default="base",
+                     help="motion in the robot's base frame (default) or turning with the tool")
+    dev.add_argument("--lock", choices=("none", "translation", "rotation"), default="none",
+                     help="axis lock: translation only, rotation only, or none (default)")
+    dev.add_argument("--speed", type=float, default=0.15, help="TCP speed at full deflection (m/s, default 0.15)")
+    dev.add_argument("--turn-speed", type=float, default=0.8, help="turn rate at full deflection (rad/s, default 0.8)")
+    dev.add_argument("--speed-scale", type=float, default=1.0, help="a factor on both speeds (default 1)")
+    dev.add_argument("--deadband", type=float, default=0.1, help="no motion below this deflection (0–1, default 0.1)")
+    dev.add_argument("--curve", type=float, default=2.0,
+                     help="sensitivity curve: speed ∝ deflection^curve past the deadband (default 2; 1 = linear)")
+    dev.add_argument("--no-deadman", action="store_true", help="gamepad: move without holding the dead-man button")
+    dev.add_argument("--invert-axes", default="", metavar="LIST",
+                     help="comma-separated device axes to flip (x, y, z, rx, ry, rz)")
     return ap
+
+
+def device_help() -> str:
+    """The teleop devices' buttons, for --help (the README has the same table)."""
+    from dp3_toolkit.collect.device_teleop import GAMEPAD, SPACEMOUSE_PRO, SPACEMOUSE_TWO_BUTTONS
+    from dp3_toolkit.collect.hardware.gamepad import PLAYSTATION, XBOX
+
+    labels = {p: f"{XBOX.labels[p]} / {PLAYSTATION.labels[p]}" for p in XBOX.labels}
+    blocks = [("SpaceMouse Compact, Wireless, SpaceNavigator (two buttons)", SPACEMOUSE_TWO_BUTTONS.lines()),
+              ("SpaceMouse Pro, Pro Wireless, Universal Receiver", SPACEMOUSE_PRO.lines()),
+              ("gamepad (Xbox / PlayStation): left stick x/y, right stick up/down z and left/right yaw, D-pad "
+               "pitch/roll, right trigger closes the tool", GAMEPAD.lines(labels))]
+    out = ["teleop device buttons (the keyboard's keys work too; space is the clutch):"]
+    for title, rows in blocks:
+        out.append(f"  {title}:")
+        out += [f"    {b:<22} {what}" for b, what in rows]
+    return "\n".join(out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,6 +185,7 @@ def _run(args: argparse.Namespace) -> int:
                         camera_filters=tuple(f for f in args.camera_filters.split(",") if f))
     task = make_task(task_name, robot.name, config)
     driver = _hand_driver(args, task) if source == "hand" else None  # before the store: a bad source changes nothing
+    device = _device(args, source)
     meta = dataset_metadata(task)
     if args.expert_noise:
         meta["expert_noise"] = args.expert_noise
@@ -165,10 +205,27 @@ def _run(args: argparse.Namespace) -> int:
         if source == "scripted":
             task.close()
             return _scripted(args, task_name, robot.name, config, writer, log, first_seed, out, resumed)
-        return _teleop(args, task, writer, log, first_seed, out, source, driver)
+        return _teleop(args, task, writer, log, first_seed, out, source, driver, device)
     finally:
         if log is not None:
             log.close()
+        if device is not None:
+            device.device.close()
+
+
+def _device(args, source: str):
+    """The teleop device and its motion settings, for --source spacemouse | gamepad (else None)."""
+    if source not in ("spacemouse", "gamepad"):
+        return None
+    from dp3_toolkit.collect.device_teleop import DeviceTeleop, MotionSettings
+    from dp3_toolkit.collect.hardware.devices import open_device
+
+    if not args.speed > 0 or not args.turn_speed > 0:
+        raise ValueError(f"--speed and --turn-speed must be positive, got {args.speed} and {args.turn_speed}")
+    settings = MotionSettings(speed=args.speed, turn_speed=args.turn_speed, deadband=args.deadband, curve=args.curve,
+                              frame=args.frame, lock=args.lock, scale=args.speed_scale, deadman=not args.no_deadman,
+                              invert=tuple(a.strip() for a in args.invert_axes.split(",") if a.strip()))
+    return DeviceTeleop(open_device(source, args.device, args.device_log), settings)
 
 
 def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resumed) -> int:
@@ -283,8 +340,10 @@ def _run_interface(args: argparse.Namespace) -> int:
     except BaseException:
         inner.close()
         raise
+    device = None
     try:
         driver = _hand_driver(args, task) if source == "hand" else None
+        device = _device(args, source)
         meta = dataset_metadata(task)
         out.parent.mkdir(parents=True, exist_ok=True)
         writer = DatasetWriter.open_or_create(out, meta)
@@ -293,11 +352,13 @@ def _run_interface(args: argparse.Namespace) -> int:
         safe.start_watchdog()
         log = None if args.no_mcap else McapLogger(mcap_path_for(out), meta)
         try:
-            return _teleop(args, task, writer, log, first_seed, out, source, driver)
+            return _teleop(args, task, writer, log, first_seed, out, source, driver, device)
         finally:
             if log is not None:
                 log.close()
     finally:
+        if device is not None:
+            device.device.close()
         task.close()
 
 
@@ -337,7 +398,7 @@ def _hand_driver(args, task):
         raise ValueError(f"--hand-source {args.hand_source or 'webcam:0'}: {exc}") from exc
 
 
-def _teleop(args, task, writer, log, first_seed, out, source, driver=None) -> int:
+def _teleop(args, task, writer, log, first_seed, out, source, driver=None, device=None) -> int:
     from dp3_toolkit.collect.live import LiveCollector
     from dp3_toolkit.collect.terminal import TerminalKeys
 
@@ -346,22 +407,29 @@ def _teleop(args, task, writer, log, first_seed, out, source, driver=None) -> in
     recorded = driver is not None and not driver.live
     use_terminal = TerminalKeys.available()
     status_line = StatusLine() if args.no_browser and use_terminal else None
-    if args.no_browser and not use_terminal and not recorded:
+    if args.no_browser and not use_terminal and not recorded and device is None:
         raise ValueError("keyboard teleop needs a terminal (stdin is not a TTY) or the browser view")
     terminal = TerminalKeys() if use_terminal else None
     collector = LiveCollector(task, writer, log, first_seed=first_seed, source=source,
                               keep_failures=args.keep_failures, max_episodes=args.episodes,
                               port=None if args.no_browser else args.port, host=args.host, terminal=terminal,
-                              driver=driver, status_line=status_line)
+                              driver=driver, status_line=status_line, device=device)
     if collector.server is not None:
         print(f"browser view: {collector.url}", flush=True)
     if recorded:
         print(f"replaying {args.hand_source} onto {task.robot.name} in {task.name} into {out} "
               f"({writer.n_episodes} episodes so far); recording starts now and ends with the source", flush=True)
+    elif device is not None:
+        print(f"recording {task.name} with {task.robot.name} into {out} ({writer.n_episodes} episodes so far) from "
+              f"{device.device.name} ({device.device.info.get('path', '')}); its buttons: "
+              + " · ".join(f"{b} {what}" for b, what in device.map.lines(device.labels))
+              + "; keys B/Enter/X/Z/P/Esc and space (clutch) work too", flush=True)
     else:
         print(f"recording {task.name} with {task.robot.name} into {out} ({writer.n_episodes} episodes so far); "
               f"B start · Enter save · X discard · Z re-record · P reset · Esc quit"
               + (" · space clutch" if driver else ""), flush=True)
+    if device is not None:
+        device.device.start()
     try:
         if terminal is not None:
             with terminal:
@@ -375,6 +443,9 @@ def _teleop(args, task, writer, log, first_seed, out, source, driver=None) -> in
         driver.close()
         print(f"retargeted {driver.frames_used} hand frames", flush=True)
     print(f"saved {status.saved} episodes to {out} ({writer.n_episodes} in total)", flush=True)
+    if status.error:
+        print(f"dp3-collect: error: {status.error} in {out}", file=sys.stderr)
+        return 1
     return 0
 
 

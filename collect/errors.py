@@ -37,3 +37,8 @@ class CalibrationError(WorkcellError, ValueError):
 
 class CameraSourceError(WorkcellError, ValueError):
     """A camera source that cannot deliver frames: no camera, an unknown serial, a recording without depth."""
+
+
+class DeviceError(WorkcellError, RuntimeError):
+    """A teleop device that cannot be found, opened or read: none plugged in, no access to it, unplugged mid-session,
+    or a recorded stream that is not one."""

@@ -1,13 +1,17 @@
 """`LiveCollector`: interactive recording at a fixed control rate, driven from the terminal and the browser.
 
 Each control tick: drain key events (terminal reader, browser hotkeys and buttons) → (a robot on its own clock,
-`robot_task.RobotTask`: read its newest observation) → integrate the teleop target → step the task with it → append the observation/action to the episode buffer while recording → refresh the browser
-view (policy cloud, robot and objects, depth image, status). The episode lifecycle is start (B), save (Enter),
+`robot_task.RobotTask`: read its newest observation) → integrate the teleop target (held keys, or a 6-DoF device's
+newest reading through `device_teleop.DeviceTeleop`, whose buttons also drive the lifecycle) → step the task with it
+→ append the observation/action to the episode buffer while recording → refresh the browser view (policy cloud,
+robot and objects, depth image, status, the device's live state). The episode lifecycle is start (B), save (Enter),
 discard (X), re-record the last saved one (Z), reset the scene with a new seed (P), quit (Esc). When the task's
 detector reports success during a recording, the episode is saved automatically and marked successful; a manual
 save of an unsuccessful episode is kept (marked failed) only with ``keep_failures``; a task without a detector (a
 real robot) is judged by the operator: a manual save marks the episode successful. With a `terminal.StatusLine`
 (terminal-only mode) one line shows TCP, tool, recording state, frame count and the detector, redrawn in place.
+A device that fails or is unplugged (`DeviceError`) holds the robot at its last target, discards the unsaved
+episode and keeps every saved one; a recorded device stream then ends the session with the error.
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dp3_toolkit.collect.device_teleop import DeviceTeleop
+from dp3_toolkit.collect.errors import DeviceError
 from dp3_toolkit.collect.recording import EpisodeBuffer, log_step
 from dp3_toolkit.collect.sim.tasks.base import Task
 from dp3_toolkit.collect.teleop import COMMAND_KEYS, KEY_HELP, MOTION_KEYS, HeldKeys, TeleopTarget
@@ -42,6 +48,7 @@ class Status:
     seed: int = 0
     message: str = ""
     quit: bool = False
+    error: str = ""  # why the session ended early (a failed device)
 
 
 class LiveCollector:
@@ -63,6 +70,7 @@ class LiveCollector:
         out=print,
         driver=None,
         status_line=None,
+        device: DeviceTeleop | None = None,
     ) -> None:
         self.task = task
         self.writer = writer
@@ -73,6 +81,8 @@ class LiveCollector:
         self.terminal = terminal
         self.out = out
         self.driver = driver  # a HandDriver: hand tracking instead of the keyboard target
+        self.device = device  # a DeviceTeleop: a SpaceMouse or gamepad moves the target, its buttons the lifecycle
+        self.device_error: str | None = None
         self.status_line = status_line  # a terminal.StatusLine: the one-line live status (terminal-only mode)
         if status_line is not None:
             self.out = status_line.print
@@ -113,6 +123,8 @@ class LiveCollector:
 
     def _handle(self, command: str) -> None:
         st = self.status
+        if command == "start_save":  # a device's one button for both
+            command = "save" if st.recording else "start"
         if command == "start":
             if not st.recording:
                 self.buffer = EpisodeBuffer()
@@ -198,6 +210,11 @@ class LiveCollector:
                 self.status.message = "clutch engaged: the robot follows the hand" if engaged else \
                     "clutch released: the robot holds; move freely, press space to re-engage"
             return
+        if self.device is not None and name == "space":  # the device's clutch, from the keyboard too
+            self.device.clutch = not self.device.clutch
+            self.status.message = "clutch engaged: the device moves the robot" if self.device.clutch else \
+                "clutch released: the robot holds; press space to re-engage"
+            return
         if name in MOTION_KEYS:
             with self._lock:
                 if nudge or self.held.press(name):
@@ -233,6 +250,10 @@ class LiveCollector:
                 self.status.quit = True
                 return
         else:
+            if self.device is not None:
+                self._device_tick(dt)
+                if self.status.quit:
+                    return
             with self._lock:
                 self.target.integrate(self.held.held(), dt)
                 action = self.task.pose_action(self.target.position, self.target.rotation, self.target.tool)
@@ -253,6 +274,39 @@ class LiveCollector:
         if self.status_line is not None:
             self.status_line.update(self.status_text())
 
+    def _device_tick(self, dt: float) -> None:
+        """The device's motion into the target and its buttons into commands; a failed device holds the robot."""
+        if self.device_error is not None:
+            return
+        try:
+            commands = self.device.step(self.target, dt, self.task.home_rotation)
+        except DeviceError as exc:
+            self._device_lost(exc)
+            return
+        for name in commands:
+            self.handle(name)
+        if self.device.device.ended and not self.status.quit:  # a recorded stream has been played to its end
+            if self.status.recording:
+                self.status.success = self.status.success or bool(self.task.is_success())
+                if self.status.success:
+                    self._save(auto=True)
+                else:
+                    self.handle("discard")
+            self.status.quit = True
+
+    def _device_lost(self, exc: DeviceError) -> None:
+        st = self.status
+        if st.recording:
+            self._handle("discard")
+        self.device.clutch = False
+        n = self.writer.n_episodes
+        self.device_error = (f"{exc}; the robot held still at its last target; {n} saved episode"
+                             f"{'' if n == 1 else 's'} kept, the unsaved episode (if any) discarded")
+        st.message = self.device_error
+        self.out(st.message)
+        if self.device.device.info.get("path", "").startswith("file:"):
+            st.error, st.quit = self.device_error, True
+
     def status_text(self) -> str:
         """One line: TCP, tool, recording state, frame count and the success detector."""
         st = self.status
@@ -269,7 +323,10 @@ class LiveCollector:
         if self.driver is not None:
             hand = " · hand " + ("tracked" if self.driver.tracked else "LOST") + (
                 "" if self.driver.engaged else " (clutch released)")
-        return (f"{rec} · TCP {pos[0]:+.3f} {pos[1]:+.3f} {pos[2]:+.3f} m · tool {tool_s} · {det}{hand} · "
+        dev = ""
+        if self.device is not None:
+            dev = " · DEVICE LOST: holding" if self.device_error else f" · {self.device.status_text()}"
+        return (f"{rec} · TCP {pos[0]:+.3f} {pos[1]:+.3f} {pos[2]:+.3f} m · tool {tool_s} · {det}{hand}{dev} · "
                 f"seed {st.seed}")
 
     def run(self) -> Status:
@@ -330,6 +387,11 @@ class LiveCollector:
         if self.driver is not None:
             with gui.add_folder("Hand tracking"):
                 gui.add_button("Clutch (space)").on_click(lambda _e: self.key("space"))
+        elif self.device is not None:
+            with gui.add_folder(f"Device: {self.device.device.name}"):
+                self.device_md = gui.add_markdown("")
+                gui.add_button("Clutch (space)").on_click(lambda _e: self.key("space"))
+                gui.add_button("Base / tool frame").on_click(lambda _e: self.device._setting("frame"))
         else:
             with gui.add_folder("Gripper / hand"):
                 gui.add_button("Toggle (space)").on_click(lambda _e: self.events.put(("command", "toggle_tool")))
@@ -339,6 +401,9 @@ class LiveCollector:
                     gui.add_button(label).on_click(lambda _e, k=key: self.key(k, nudge=True))
         self.depth_img = gui.add_image(np.zeros((self.task.config.camera.height, self.task.config.camera.width, 3),
                                                 np.uint8), label="depth", format="png")
+        if self.device is not None:
+            gui.add_markdown(f"**{self.device.device.name}**\n\n" + "\n".join(
+                f"- `{b}` {what}" for b, what in self.device.map.lines(self.device.labels)))
         keys = KEY_HELP if self.driver is None else [("space", "clutch: hold the robot / re-anchor"),
                                                       *[(k, v) for k, v in KEY_HELP if k in ("B", "Enter", "X", "Z", "P",
                                                                                               "Esc")]]
@@ -347,6 +412,19 @@ class LiveCollector:
             cmd = gui.add_command(f"key {name}", hotkey=hotkey)
             cmd.on_trigger(lambda _e, n=name: self.key(n))
         self._refresh()
+
+    def device_markdown(self) -> str:
+        """The device's live state for the browser: axes, buttons, clutch, frame, lock, speed."""
+        if self.device_error:
+            return f"**device lost — holding**  \n{self.device_error}"
+        d = self.device.status
+        bars = "  \n".join(f"`{n:>2}` {v:+.2f} " + "▮" * int(round(abs(v) * 10))
+                            for n, v in zip(("x", "y", "z", "rx", "ry", "rz"), d.axes))
+        lab = self.device.labels
+        buttons = ", ".join(sorted(lab.get(b, b) for b in d.buttons)) or "none"
+        motion = "moving" if d.moving else ("still" if d.engaged else "**held: clutch off or dead-man released**")
+        return (f"{bars}  \nbuttons: {buttons}  \n{motion} · frame **{d.frame}** · lock {d.lock} · speed ×{d.scale:g}"
+                f" · {d.reports} reports")
 
     def _refresh(self) -> None:
         if self.server is None:
@@ -361,6 +439,8 @@ class LiveCollector:
                 (" · clutch engaged" if self.driver.engaged else " · **clutch released**")
             self.status_md.content += f"  \n{st_hand} · {self.driver.frames_used} frames"
         self.success_md.content = "**task success: yes**" if st.success else "task success: not yet"
+        if self.device is not None:
+            self.device_md.content = self.device_markdown()
         if "point_cloud" in self.obs:
             self.cloud.update(self.obs["point_cloud"])
         if self.view is not None:

@@ -96,12 +96,16 @@ class TeleopTarget:
     tool_open: np.ndarray
     tool_closed: np.ndarray
     closed: bool = False
+    #: An analog tool command in [0, 1] (a gamepad trigger) while one is given; it overrides ``closed``.
+    closure: float | None = None
     speed: float = 0.10  # m/s
     turn_speed: float = 0.6  # rad/s
     step_time: float = 0.1  # a single press moves as far as holding for this long
 
     @property
     def tool(self) -> np.ndarray:
+        if self.closure is not None:
+            return self.tool_open + float(self.closure) * (self.tool_closed - self.tool_open)
         return self.tool_closed if self.closed else self.tool_open
 
     def integrate(self, held: set[str], dt: float) -> None:
@@ -119,6 +123,8 @@ class TeleopTarget:
         self.integrate({key}, self.step_time)
 
     def command(self, name: str) -> None:
+        if name in ("toggle_tool", "close_tool", "open_tool"):
+            self.closure = None
         if name == "toggle_tool":
             self.closed = not self.closed
         elif name == "close_tool":
