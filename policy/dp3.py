@@ -130,20 +130,28 @@ class DP3Policy(nn.Module):
         return feats.reshape(b, -1)
 
     # ---- training ---------------------------------------------------------------------------------------------
-    def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        """MSE between the predicted and the true normalized action chunk (B, H, Da) at random noise levels."""
+    def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                     noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None) -> torch.Tensor:
+        """MSE between the predicted and the true normalized action chunk (B, H, Da) at random noise levels. The
+        noise and the timesteps are drawn from ``generator`` unless given (the training-step parity test gives the
+        official run's)."""
         cond = self.encode(batch["point_cloud"], batch["agent_pos"])
         x0 = self.normalizer.normalize("action", batch["action"])
-        noise = torch.randn(x0.shape, device=x0.device, generator=generator)
-        t = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), device=x0.device, generator=generator)
+        if noise is None:
+            noise = torch.randn(x0.shape, device=x0.device, generator=generator)
+        if timesteps is None:
+            timesteps = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), device=x0.device,
+                                      generator=generator)
+        noise, t = noise.to(x0.device, x0.dtype), timesteps.to(x0.device)
         ac = self._ac.to(x0.device)[t][:, None, None]
         noisy = ac.sqrt() * x0 + (1 - ac).sqrt() * noise  # the scheduler's add_noise, in-graph
         pred = self.model(noisy, t, cond)
         return F.mse_loss(pred, x0)
 
-    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None) -> torch.Tensor:
         """The training loss (so DistributedDataParallel can wrap the policy)."""
-        return self.compute_loss(batch, generator)
+        return self.compute_loss(batch, generator, noise, timesteps)
 
     # ---- sampling ---------------------------------------------------------------------------------------------
     @torch.inference_mode()

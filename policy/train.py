@@ -117,7 +117,8 @@ def recipe_defaults(ds: Dataset, scheduler: str = "ddim") -> dict[str, float | i
 
 
 class EMA:
-    """Exponential moving average of the weights with DP3's warm-up: decay(k) = 1 − (1 + k)^−power, ≤ 0.9999."""
+    """Exponential moving average of the weights with DP3's warm-up: at its n-th update the decay is 0 for n ≤ 2 and
+    1 − (n − 1)^−power after that, at most 0.9999 — the official EMAModel's (update_after_step 0, inv_gamma 1)."""
 
     def __init__(self, model: torch.nn.Module, power: float = 0.75, max_value: float = 0.9999,
                  foreach: bool = True) -> None:
@@ -128,7 +129,7 @@ class EMA:
         self.foreach = foreach
 
     def decay(self) -> float:
-        k = self.step - 1
+        k = self.step - 2  # the official code computes the decay from the count of updates before this one, less one
         if k <= 0:
             return 0.0
         return float(min(max(1 - (1 + k) ** -self.power, 0.0), self.max_value))
@@ -298,9 +299,12 @@ class Trainer:
             "batch_in_epoch": batch_in_epoch, **self.meta, "saved_at": time.time(),
         })
 
-    def train_step(self, windows: np.ndarray, aug: np.random.Generator | None) -> float:
+    def train_step(self, windows: np.ndarray, aug: np.random.Generator | None, noise: torch.Tensor | None = None,
+                   timesteps: torch.Tensor | None = None) -> float:
+        """One optimizer step on the given windows: loss, backward, AdamW, the schedule, the EMA. The noise and
+        timesteps come from the run's generator unless given (tests/test_train_parity.py gives the official run's)."""
         with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
-            loss = self.model(self.data.batch(windows, aug), self.gen)
+            loss = self.model(self.data.batch(windows, aug), self.gen, noise, timesteps)
         self.opt.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.step(self.opt)
