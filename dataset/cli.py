@@ -29,6 +29,10 @@ def _print_info(d: dict) -> None:
     print()
     if d["success_rate"] is not None:
         print(f"  success rate: {100 * d['success_rate']:.1f} %   sources: {', '.join(d['sources']) or '-'}")
+    iv = d.get("interventions")
+    if iv is not None:
+        print(f"  takeovers: {iv['takeovers']} in {iv['episodes_with_takeovers']} of {d['episodes']} episodes; "
+              f"{iv['human_frames']} of {iv['human_frames'] + iv['policy_frames']} frames by the operator")
     if d["partial_data_ignored"]:
         print("  note: trailing data of an interrupted append is ignored (the next append overwrites it)")
     print("  arrays:")

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from dp3_toolkit.dataset import interventions
 from dp3_toolkit.dataset.errors import CorruptDatasetError, DatasetError, IncompatibleDatasetError
 from dp3_toolkit.dataset.mcap_log import McapLogger
 from dp3_toolkit.dataset.pointcloud import (
@@ -55,6 +56,7 @@ def info(ds: Dataset) -> dict[str, Any]:
         if len(lengths) else None,
         "success_rate": float(np.mean(succ)) if succ else None,
         "sources": sorted({e.source for e in eps if e.source}),
+        "interventions": interventions.summary(ds),
         "partial_data_ignored": ds.has_partial,
         "arrays": {
             k: {"shape": list(ds.data[k].shape), "dtype": str(np.dtype(ds.data[k].dtype)),
@@ -122,8 +124,12 @@ def validate(path: str | os.PathLike, storage_options: dict | None = None) -> li
 
 
 def stats(ds: Dataset, keys: Iterable[str] | None = None) -> dict[str, dict[str, Any]]:
-    """Per-dimension min / max / mean / std of each key; clouds are summarised per xyz axis without padding."""
+    """Per-dimension min / max / mean / std of each key; clouds are summarised per xyz axis without padding; a
+    dataset of corrected rollouts also gets its takeover counts (``interventions``)."""
     out: dict[str, dict[str, Any]] = {}
+    takeovers = interventions.summary(ds)
+    if takeovers is not None:
+        out["interventions"] = {k: v for k, v in takeovers.items() if k != "per_episode"}
     for k in keys or ds.keys:
         a = ds.load([k])[k]
         if a.dtype.kind not in "fiub" or a.ndim == 0:

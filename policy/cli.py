@@ -46,7 +46,11 @@ def _in_training_evaluator(episodes_seed: int = 1000):
 def train_main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="dp3-train", description="Train DP3 or Simple DP3 on a dataset. Shapes, "
                                  "layouts, crop and point count come from the dataset; the recipe is the paper's.")
-    ap.add_argument("dataset", help="dataset path or fsspec URL")
+    ap.add_argument("dataset", nargs="+", help="dataset path(s) or fsspec URL(s): demonstrations and corrected rollouts "
+                                               "(dp3-deploy --takeover --record) of one task train as one")
+    ap.add_argument("--train-on", choices=("all", "human"), default="all",
+                    help="all windows (default), or only those whose actions a human produced: every frame of a "
+                         "demonstration, the takeovers of a corrected rollout (HG-DAgger); stored in the run")
     ap.add_argument("--variant", choices=("simple_dp3", "dp3"), default="simple_dp3")
     ap.add_argument("--out", help="run folder (default runs/<dataset>-<variant>)")
     ap.add_argument("--epochs", type=int, help="epochs (default: enough for --steps optimizer steps)")
@@ -86,13 +90,13 @@ def train_main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    out = args.out or _default_out(args.dataset, args.variant)
+    out = args.out or _default_out(args.dataset[0], args.variant)
     cfg = TrainConfig(epochs=args.epochs, target_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                       seed=args.seed, device=args.device, checkpoint_every=args.checkpoint_every,
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes, tensorboard=args.tensorboard,
                       wandb=args.wandb, augment_shift=args.augment_shift, augment_rotate=args.augment_rotate,
                       state_min_range=args.state_min_range,
-                      precision=args.precision)
+                      precision=args.precision, train_on=args.train_on)
     policy_cfg = {"variant": args.variant, "horizon": args.horizon, "n_obs_steps": args.n_obs_steps,
                   "n_action_steps": args.n_action_steps, "scheduler": args.scheduler,
                   "num_inference_steps": args.inference_steps}
@@ -100,9 +104,10 @@ def train_main(argv: list[str] | None = None) -> int:
         from dp3_toolkit.dataset.store import open_dataset
         from dp3_toolkit.collect.sim.tasks import TASKS
 
-        ds = open_dataset(args.dataset)
+        ds = open_dataset(args.dataset[0])
         evaluate = _in_training_evaluator() if ds.attrs.get("task") in TASKS and args.eval_episodes > 0 else None
-        summary = train(args.dataset, out, policy_cfg, cfg, resume=args.resume, evaluate=evaluate,
+        summary = train(args.dataset if len(args.dataset) > 1 else args.dataset[0], out, policy_cfg, cfg,
+                        resume=args.resume, evaluate=evaluate,
                         progress=sys.stderr.isatty() or os.environ.get("DP3_PROGRESS") == "1")
     except (PolicyError, DatasetError, ValueError) as exc:
         print(f"dp3-train: error: {exc}", file=sys.stderr)

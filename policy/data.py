@@ -4,6 +4,12 @@ Windows are `dataset.windows.window_index` rows (DP3's `SequenceSampler`: H fram
 before each episode and Ta − 1 after) and a batch reads exactly `dataset.windows.window_frames` of them, so the
 tested window code is the training code. Only the To observation frames the encoder uses are gathered.
 
+Several datasets (demonstrations and corrected rollouts of one task and layout) train as one: their episodes are
+concatenated, and windows never cross an episode. ``train_on="human"`` keeps only the windows whose H action frames
+were all produced by a human (`dataset.interventions`: every frame of a demonstration, the takeover frames of a
+corrected rollout) — HG-DAgger's rule that the policy learns the operator's actions only; ``"all"`` keeps every
+window.
+
 Translation augmentation (``shift`` metres): each window's scene moves by one random x/y offset — its real points
 (not the zero rows that pad clouds to N points, which deployment never moves either), its end-effector state and
 its absolute end-effector actions alike.
@@ -17,38 +23,66 @@ a demonstration of a cube at yaw ψ grasped at yaw φ also shows the cube at ψ 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
+from dp3_toolkit.dataset import interventions
 from dp3_toolkit.dataset.store import Dataset
 from dp3_toolkit.dataset.windows import window_frames, window_index
 from dp3_toolkit.policy.checkpoint import fingerprint
 from dp3_toolkit.policy.dp3 import PolicyConfig
 from dp3_toolkit.policy.errors import TrainingError
 
+#: Which windows train: every one, or only those whose actions a human produced (HG-DAgger).
+TRAIN_ON = ("all", "human")
+
 
 class TrainingData:
     """Point clouds (xyz), ``agent_pos`` (from data/state) and actions in memory — on the training device."""
 
-    def __init__(self, ds: Dataset, cfg: PolicyConfig, device: torch.device, shift: float = 0.0,
-                 rotate: float = 0.0) -> None:
-        for key in ("point_cloud", "state", "action"):
-            if key not in ds.keys:
-                raise TrainingError(f"{ds.path}: no data/{key}; DP3 needs point_cloud, state and action")
-        if ds.n_episodes == 0:
-            raise TrainingError(f"{ds.path}: the dataset has no episodes; record some with dp3-collect first")
-        arrays = ds.load(["point_cloud", "state", "action"])
-        for key, a in arrays.items():
-            bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
-            if bad.any():
-                raise TrainingError(f"{ds.path}: data/{key} has NaN or inf at frame {int(np.argmax(bad))}; "
-                                    f"fix or delete that episode (dp3-dataset validate / delete)")
-        self.arrays = {"point_cloud": np.ascontiguousarray(arrays["point_cloud"][..., :3], dtype=np.float32),
-                       "agent_pos": arrays["state"].astype(np.float32),
-                       "action": arrays["action"].astype(np.float32)}
-        self.fingerprint = fingerprint(ds.episode_ends, self.arrays)
-        self.index = window_index(ds.episode_ends, cfg.horizon, cfg.n_obs_steps - 1, cfg.n_action_steps - 1)
+    def __init__(self, ds: Dataset | Sequence[Dataset], cfg: PolicyConfig, device: torch.device, shift: float = 0.0,
+                 rotate: float = 0.0, train_on: str = "all") -> None:
+        datasets = [ds] if isinstance(ds, Dataset) else list(ds)
+        if train_on not in TRAIN_ON:
+            raise TrainingError(f"--train-on must be one of {', '.join(TRAIN_ON)}, got {train_on!r}")
+        loaded, ends, human, offset = [], [], [], 0
+        for d in datasets:
+            for key in ("point_cloud", "state", "action"):
+                if key not in d.keys:
+                    raise TrainingError(f"{d.path}: no data/{key}; DP3 needs point_cloud, state and action")
+            if d.n_episodes == 0:
+                raise TrainingError(f"{d.path}: the dataset has no episodes; record some with dp3-collect first")
+            arrays = d.load(["point_cloud", "state", "action"])
+            for key, a in arrays.items():
+                bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+                if bad.any():
+                    raise TrainingError(f"{d.path}: data/{key} has NaN or inf at frame {int(np.argmax(bad))}; "
+                                        f"fix or delete that episode (dp3-dataset validate / delete)")
+            loaded.append(arrays)
+            ends.append(np.asarray(d.episode_ends, np.int64) + offset)
+            human.append(interventions.human_frames(d))
+            offset += d.n_frames
+        ds = datasets[0]
+        cat = {k: np.concatenate([a[k] for a in loaded]) for k in ("point_cloud", "state", "action")}
+        episode_ends = np.concatenate(ends)
+        self.arrays = {"point_cloud": np.ascontiguousarray(cat["point_cloud"][..., :3], dtype=np.float32),
+                       "agent_pos": cat["state"].astype(np.float32),
+                       "action": cat["action"].astype(np.float32)}
+        self.human = np.concatenate(human)
+        self.fingerprint = fingerprint(episode_ends, self.arrays)
+        self.index = window_index(episode_ends, cfg.horizon, cfg.n_obs_steps - 1, cfg.n_action_steps - 1)
         self.horizon, self.n_obs = cfg.horizon, cfg.n_obs_steps
+        self.train_on = train_on
+        self.windows_available = len(self.index)
+        if train_on == "human":
+            keep = self.human[window_frames(self.index, self.horizon)].all(axis=1)
+            if not keep.any():
+                raise TrainingError("--train-on human: no window of H frames was produced by a human in "
+                                    + ", ".join(str(d.path) for d in datasets)
+                                    + " (demonstrations, or the takeovers of dp3-deploy --takeover recordings)")
+            self.index = self.index[keep]
         self.device = device
         self.tensors = {k: torch.from_numpy(v).to(device) for k, v in self.arrays.items()}
         self.shift = float(shift)

@@ -9,6 +9,12 @@ real one. Real robots go through the safety layer (workspace box, TCP speed, wat
 its calibration; after each rollout the operator types whether it succeeded. Each rollout can be recorded as an
 episode of a new dataset (observations, actions and the planned chunks) for `dp3-view` and fine-tuning; the
 per-stage latency, achieved rate and jitter are printed per rollout and stored in the dataset's metadata.
+
+``--takeover keyboard|spacemouse|gamepad|hand`` lets the operator take control from the policy and give it back
+(Enter, the browser's button, or the device's start · save button); ``--takeover expert`` (simulation) lets the
+task's expert stand in for the operator, stepping in when the rollout goes wrong. Recorded rollouts then carry a
+per-frame ``intervention`` array (1 = the operator's action): corrections that ``dp3-train --train-on human`` learns
+from.
 """
 
 from __future__ import annotations
@@ -55,6 +61,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--port", type=int, default=8081, help="browser view: the cloud, the planned path and a STOP button")
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--no-browser", action="store_true", help="no browser view (Esc or space in the terminal stops)")
+    tk = ap.add_argument_group("takeover (corrections)")
+    tk.add_argument("--takeover", choices=("keyboard", "spacemouse", "gamepad", "hand", "expert"),
+                    help="who can take over from the policy: Enter (terminal or browser) or the device's start · "
+                         "save button switches; expert: the task's scripted expert steps in by a rule (simulation)")
+    tk.add_argument("--takeover-device", default="auto", metavar="SPEC",
+                    help="spacemouse / gamepad: auto, a device path, or file:PATH (a recorded report stream)")
+    tk.add_argument("--hand-source", help="hand: webcam:N, video:PATH, file:PATH, visionpro:IP (simulated robot)")
+    tk.add_argument("--intervene-distance", type=float, default=0.04, metavar="M",
+                    help="expert: step in when the TCP is this far from the expert's plan (default 0.04 m) ...")
+    tk.add_argument("--intervene-patience", type=int, default=3, metavar="N", help="... for N steps (default 3)")
+    tk.add_argument("--intervene-stall", type=float, default=0.7, metavar="F",
+                    help="expert: also step in when the task is not solved after F of the steps (default 0.7)")
     return ap
 
 
@@ -126,7 +144,19 @@ def _run(args: argparse.Namespace) -> int:
         robot.start_watchdog()
     camera, extrinsics = _camera(args, robot, policy, sim)
     tick = robot.tick if isinstance(robot, SimRobot) else None
-    runner = RobotRunner(policy, robot, camera, home, extrinsics=extrinsics, tick=tick)
+    operator = _operator(args, robot, task, sim) if args.takeover else None
+    runner = RobotRunner(policy, robot, camera, home, extrinsics=extrinsics, tick=tick, operator=operator)
+    if operator is not None:
+        def announce(step: int, driver: str) -> None:
+            why = f" ({operator.reason})" if getattr(operator, "reason", "") else ""
+            print(f"  step {step}: {'the operator takes over' + why if driver == 'human' else 'back to the policy'}",
+                  flush=True)
+
+        runner.on_switch = announce
+        print(f"takeover: {operator.status_text()} — "
+              + ("steps in by its rule" if args.takeover == "expert" else
+                 "Enter (terminal or browser) or the device's start · save button takes over and hands back"),
+              flush=True)
     import contextlib
 
     from dp3_toolkit.collect.terminal import TerminalKeys
@@ -167,13 +197,16 @@ def _run(args: argparse.Namespace) -> int:
                 robot.stop()
                 success = input(f"rollout {k}: did it succeed? [y/n] ").strip().lower().startswith("y")
             t = out.timing.summary(runner.period)
-            results.append({"seed": seed, "success": bool(success), "steps": out.steps, **t})
+            results.append({"seed": seed, "success": bool(success), "steps": out.steps, "takeovers": out.takeovers,
+                            "human_steps": out.human_steps, **t})
             episodes.append((seed, bool(success), out.frames))
             print(f"rollout {k} (seed {seed}): {'success' if success else 'failure'} in {out.steps} steps; "
                   f"sensor {t.get('sensor_ms_median', 0):.1f} ms, cloud {t.get('cloud_ms_median', 0):.1f} ms, "
                   f"network {t.get('network_ms_median', 0):.1f} ms (p95 {t.get('network_ms_p95', 0):.1f}), command "
                   f"{t.get('command_ms_median', 0):.1f} ms; {t.get('rate_hz', 0):.1f} Hz, jitter "
-                  f"{t.get('jitter_ms', 0):.1f} ms", flush=True)
+                  f"{t.get('jitter_ms', 0):.1f} ms"
+                  + (f"; {out.takeovers} takeover(s), {out.human_steps} operator steps" if operator is not None else ""),
+                  flush=True)
     finally:
         stack.close()
         try:
@@ -182,6 +215,8 @@ def _run(args: argparse.Namespace) -> int:
             pass  # the robot is gone; nothing left to stop
         camera.close()
         robot.close()
+        if operator is not None:
+            operator.close()
         if view is not None:
             view.close()
     if interrupted is not None:
@@ -193,6 +228,10 @@ def _run(args: argparse.Namespace) -> int:
     ok = sum(r["success"] for r in results)
     lo, hi = wilson_interval(ok, len(results))
     print(f"{ok}/{len(results)} successful = {100 * ok / len(results):.0f} % (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)")
+    if operator is not None:
+        print(f"takeovers: {sum(r['takeovers'] for r in results)} in "
+              f"{sum(r['takeovers'] > 0 for r in results)} of {len(results)} rollouts; "
+              f"{sum(r['human_steps'] for r in results)} operator steps of {sum(r['steps'] for r in results)}")
     if args.record:
         _write_record(args, policy, task, episodes, results)
         print(f"recorded {len(episodes)} rollouts in {args.record} (dp3-view {args.record})")
@@ -201,6 +240,20 @@ def _run(args: argparse.Namespace) -> int:
                                                "successes": ok, "episodes": len(results), "rollouts": results},
                                               indent=2))
     return 0
+
+
+def _operator(args, robot, task, sim: bool):
+    """The takeover operator of --takeover (collect.takeover)."""
+    from dp3_toolkit.collect import takeover
+
+    in_process = task if sim and not args.realtime else None
+    if args.realtime and args.takeover in ("hand", "expert"):
+        raise ValueError(f"--takeover {args.takeover} reads the task in this process: drop --realtime")
+    rule = takeover.InterventionRule(distance=args.intervene_distance, patience=args.intervene_patience,
+                                     stall=args.intervene_stall)
+    return takeover.make_operator(args.takeover, robot, in_process, device=args.takeover_device,
+                                  hand_source=args.hand_source, rule=rule,
+                                  max_steps=args.max_steps or (task.max_steps if task is not None else None))
 
 
 def _camera(args, robot, policy, sim: bool):
@@ -247,4 +300,5 @@ def _write_record(args, policy, task, episodes, results) -> None:
             "deploy_timing": results, "state_names": policy.state_names, "action_names": policy.action_names}
     writer = DatasetWriter.create(args.record, meta)
     for seed, ok, frames in episodes:
-        writer.add_episode(frames, seed=seed, success=ok, source="policy-deploy")
+        corrected = "intervention" in frames and bool(np.any(frames["intervention"]))
+        writer.add_episode(frames, seed=seed, success=ok, source="policy-corrected" if corrected else "policy-deploy")

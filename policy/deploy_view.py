@@ -1,7 +1,9 @@
 """`DeployView`: the browser view of a running deployment — the cloud the policy sees, the TCP path it plans, the
-TCP now, per-stage latency — with a STOP button; and `TerminalStop`, the same stop from the terminal (Esc or
-space). Both only set the runner's stop request and call the robot's own emergency stop when it has one (the safety
-layer's), so the arm stops at once even if the loop is busy planning.
+TCP now, per-stage latency, who is driving — with a STOP button and, with a takeover operator, a Take over / Hand
+back button (and the keyboard operator's keys as hotkeys); and `TerminalStop`, the same stop from the terminal (Esc
+or space), which passes every other key to the operator (Enter takes over and hands back). Both only set the
+runner's stop request and call the robot's own emergency stop when it has one (the safety layer's), so the arm
+stops at once even if the loop is busy planning.
 """
 
 from __future__ import annotations
@@ -43,6 +45,20 @@ class DeployView:
         self.request_stop = _stopper(runner, robot, "operator (browser)")
         self.stop_button.on_click(lambda _e: self.request_stop())
         self.status = self.server.gui.add_markdown("waiting for the first step")
+        self.driver_md = None
+        operator = getattr(runner, "operator", None)
+        if operator is not None:
+            self.takeover_button = self.server.gui.add_button("Take over / hand back (Enter)")
+            self.takeover_button.on_click(lambda _e: operator.request_takeover())
+            self.driver_md = self.server.gui.add_markdown("**driving: policy**")
+            from dp3_toolkit.collect.live import BROWSER_HOTKEYS
+
+            keys = {**BROWSER_HOTKEYS, "enter": "enter"}
+            for hotkey, name in keys.items():
+                if hotkey in ("B", "X", "Z", "P"):  # recording keys: nothing to record here
+                    continue
+                cmd = self.server.gui.add_command(f"key {name}", hotkey=hotkey)
+                cmd.on_trigger(lambda _e, n=name: operator.key(n))
         self.url = f"http://{host}:{self.server.get_port()}"
         self.steps = 0
 
@@ -58,6 +74,10 @@ class DeployView:
         t = info["stage_ms"]
         self.status.content = (f"rollout {info['rollout']} · step {info['step'] + 1} · "
                                + " · ".join(f"{k} {v:.1f} ms" for k, v in t.items()))
+        if self.driver_md is not None:
+            who = info.get("driver", "policy")
+            self.driver_md.content = ("**driving: the policy**" if who == "policy" else
+                                      f"**driving: human** ({info.get('operator')})")
 
     def close(self) -> None:
         self.server.stop()
@@ -71,6 +91,7 @@ class TerminalStop:
 
         self.keys = TerminalKeys()
         self.request_stop = _stopper(runner, robot, "operator (terminal)")
+        self.operator = getattr(runner, "operator", None)
         self._running = threading.Event()
 
     def __enter__(self) -> TerminalStop:
@@ -84,8 +105,11 @@ class TerminalStop:
         import time
 
         while self._running.is_set():
-            if {"esc", "space"} & set(self.keys.poll()):
-                self.request_stop()
+            for k in self.keys.poll():
+                if k in ("esc", "space"):
+                    self.request_stop()
+                elif self.operator is not None:
+                    self.operator.key(k)
             time.sleep(0.02)
 
     def __exit__(self, *exc: object) -> None:

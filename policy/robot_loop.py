@@ -8,6 +8,14 @@ TCP pose and tool. Then time passes: a caller-stepped simulated robot is ticked 
 is left to move while the loop sleeps until the next period. Each stage is timed (sensor, cloud, network,
 command), and so is the loop period, so achieved rate and jitter are measured, not assumed. With a caller-stepped
 `SimRobot` the loop produces exactly the actions `dp3-eval` does on the same scene (tests/test_deploy.py).
+
+With an ``operator`` (`collect.takeover`: keyboard, SpaceMouse, gamepad, hand tracking, or the task's expert in
+simulation) the loop asks it every step whether it wants control. A takeover discards the current chunk and starts
+the operator's target at the robot's pose (bumpless); while the operator drives, its actions go to the robot
+through the same commands (the safety layer stays in force) and the policy keeps observing; on hand-back the policy
+restarts its observation history from the current frame and plans anew. A takeover restarts the rollout's step
+budget: the operator gets the full ``max_steps`` to finish. Recorded rollouts carry ``intervention`` (1 where the
+operator produced the action) per frame.
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from dp3_toolkit.collect.hardware.camera_source import CameraSource, frame_points
@@ -54,6 +63,8 @@ class Outcome:
     success: bool | None
     timing: Timing
     frames: dict[str, np.ndarray] | None = None
+    takeovers: int = 0
+    human_steps: int = 0
 
 
 class RolloutInterrupted(DeploymentError):
@@ -69,8 +80,11 @@ class RobotRunner:
 
     def __init__(self, policy: Policy, robot: RobotInterface, camera: CameraSource,
                  home_rotation: np.ndarray, extrinsics: Callable[[RobotState, object], np.ndarray] | None = None,
-                 tick: Callable[[], None] | None = None) -> None:
+                 tick: Callable[[], None] | None = None, operator: Any = None) -> None:
         self.policy, self.robot, self.camera = policy, robot, camera
+        self.operator = operator  # a collect.takeover.Operator, or None (the policy drives throughout)
+        self.driver = "policy"  # who drives now: "policy" or "human"
+        self.on_switch: Callable[[int, str], None] | None = None  # (step, new driver), e.g. a line in the terminal
         self.home = np.asarray(home_rotation, float)
         self.extrinsics = extrinsics
         self.tick = tick
@@ -100,6 +114,10 @@ class RobotRunner:
         p.reset()
         if seed is not None:
             p.seed(seed)
+        self.driver = "policy"
+        self._takeovers = self._human_steps = 0
+        if self.operator is not None and hasattr(self.operator, "reset"):
+            self.operator.reset()
         timing = Timing()
         frames: dict[str, list] = {}
         start = last = time.perf_counter()
@@ -108,13 +126,29 @@ class RobotRunner:
         except (RobotIOError, CameraSourceError) as exc:
             n = len(timing.stages["sensor"])
             raise RolloutInterrupted(f"the rollout stopped after {n} steps: {exc}",
-                                     Outcome(n, False, timing, _stack(frames) if record and frames else None)) from exc
+                                     Outcome(n, False, timing, _stack(frames) if record and frames else None,
+                                             self._takeovers, self._human_steps)) from exc
+
+    def _switch(self, step: int, state: RobotState) -> None:
+        """Hand control to the operator (bumpless) or back to the policy (a fresh observation history)."""
+        if self.driver == "policy":
+            self.operator.begin(state, self.home)
+            self.driver = "human"
+            self._takeovers += 1
+        else:
+            self.operator.end()
+            self.policy.reset()
+            self.driver = "policy"
+        if self.on_switch is not None:
+            self.on_switch(step, self.driver)
 
     def _loop(self, max_steps, done, record, timing, frames, start, last) -> Outcome:
         p = self.policy
         chunk: list[np.ndarray] = []
         plan_index = 0
-        for step in range(max_steps):
+        step, limit = -1, max_steps
+        while step + 1 < limit:
+            step += 1
             if self.stop_event.is_set():
                 self.robot.stop()
                 raise RobotIOError("stopped by the operator")
@@ -127,17 +161,28 @@ class RobotRunner:
             if frame is None:
                 raise DeploymentError("the camera stopped delivering frames")
             t1 = time.perf_counter()
+            if self.operator is not None and len(self.operator.requests(state, step)) % 2:
+                self._switch(step, state)
+                chunk = []
+                if self.driver == "human":
+                    limit = step + max_steps
+            human = self.driver == "human"
             T = self.extrinsics(state, frame) if self.extrinsics is not None else frame.extrinsics
             points, colors = frame_points(frame, T, p.processing is not None and p.processing.use_rgb)
             obs = {"points": points, "colors": colors, "agent_pos": self.agent_pos(state)}
             p.observe(obs)
             t2 = time.perf_counter()
-            if chunk:
-                plan_index += 1
-            else:
-                chunk = list(p.plan())
+            if human:
+                action = np.asarray(self.operator.command(state, self.period), np.float64)
                 plan_index = 0
-            action = chunk.pop(0)
+                self._human_steps += 1
+            else:
+                if chunk:
+                    plan_index += 1
+                else:
+                    chunk = list(p.plan())
+                    plan_index = 0
+                action = chunk.pop(0)
             t3 = time.perf_counter()
             self.robot.command_tcp(action[:3], rotvec_to_matrix(action[3:6]) @ self.home)
             self.robot.command_tool(action[6:])
@@ -147,7 +192,8 @@ class RobotRunner:
             timing.planned.append(plan_index == 0)
             if self.on_step is not None:
                 self.on_step({"step": step, "point_cloud": p.history[-1]["point_cloud"], "agent_pos": obs["agent_pos"],
-                              "plan": p.last_plan, "action": action,
+                              "plan": None if human else p.last_plan, "action": action, "driver": self.driver,
+                              "operator": self.operator.status_text() if self.operator is not None else None,
                               "stage_ms": {k: 1e3 * timing.stages[k][-1] for k in STAGES}})
             if record:
                 row = {"state": obs["agent_pos"], "action": action.astype(np.float32),
@@ -155,8 +201,12 @@ class RobotRunner:
                        "joint_pos": state.joints if state.joints is not None else state.joint_pos.astype(np.float32),
                        "joint_vel": (state.joint_vel if state.joint_vel is not None
                                      else np.zeros_like(state.joint_pos, dtype=np.float32)),
-                       "timestamp": np.float64(t0 - start), "plan": p.last_plan.astype(np.float32),
+                       "timestamp": np.float64(t0 - start),
+                       "plan": (p.last_plan if p.last_plan is not None and not human else
+                                np.zeros((p.config.horizon, len(action)))).astype(np.float32),
                        "plan_index": np.int32(plan_index)}
+                if self.operator is not None:
+                    row["intervention"] = np.uint8(human)
                 for k, v in row.items():
                     frames.setdefault(k, []).append(np.asarray(v))
             if self.tick is not None:
@@ -166,8 +216,10 @@ class RobotRunner:
                 if delay > 0:
                     time.sleep(delay)
             if done is not None and done():
-                return Outcome(step + 1, True, timing, _stack(frames) if record else None)
-        return Outcome(max_steps, False if done is not None else None, timing, _stack(frames) if record else None)
+                return Outcome(step + 1, True, timing, _stack(frames) if record else None, self._takeovers,
+                               self._human_steps)
+        return Outcome(step + 1, False if done is not None else None, timing, _stack(frames) if record else None,
+                       self._takeovers, self._human_steps)
 
 
 def _stack(frames: dict[str, list]) -> dict[str, np.ndarray]:

@@ -90,6 +90,8 @@ class TrainConfig:
     # fp32 (the official recipe), bf16 or fp16: autocast for forward and loss; weights, optimizer and EMA stay fp32;
     # fp16 adds a gradient scaler. Meant for GPUs (tensor cores); bf16 also runs on CPUs with bf16 support.
     precision: str = "fp32"
+    # which windows train: "all", or "human" — only those whose actions a human produced (HG-DAgger on corrections)
+    train_on: str = "all"
     tensorboard: bool = False
     wandb: bool = False
 
@@ -192,15 +194,19 @@ class Trainer:
     """One training run: `Trainer(...).run()`. Construction resolves the settings (new run or resume), loads the
     data and builds the policy, optimizer, schedule and EMA; `run` is the loop."""
 
-    def __init__(self, dataset_path: str, run_dir: str | os.PathLike, policy_config: dict[str, Any] | None,
-                 cfg: TrainConfig, resume: bool) -> None:
+    def __init__(self, dataset_path: str | list[str], run_dir: str | os.PathLike,
+                 policy_config: dict[str, Any] | None, cfg: TrainConfig, resume: bool) -> None:
         self.rank, self.world, self.device = _distributed(cfg)
         if self.device.type == "cpu":  # CPU steps otherwise re-fault their activations' pages every step
             retain_freed_memory()
         self.run_dir = Path(run_dir)
         self.ckpt_path = self.run_dir / "latest.pt"
-        ds = open_dataset(dataset_path)
+        paths = [dataset_path] if isinstance(dataset_path, (str, os.PathLike)) else list(dataset_path)
+        datasets = [open_dataset(p) for p in paths]
+        ds = datasets[0]
         layout = dataset_layout(ds)
+        _check_compatible(datasets, layout)
+        dataset_path = str(paths[0])
         start = self._resume_state(dataset_path, layout) if resume else None
         if start is None and self.ckpt_path.exists():
             raise TrainingError(f"{self.run_dir} already holds a run (latest.pt); use --resume to continue it or "
@@ -227,7 +233,8 @@ class Trainer:
         self.cfg = cfg
         torch.manual_seed(cfg.seed)
         self.policy = DP3Policy(self.pconf).to(self.device)
-        self.data = TrainingData(ds, self.pconf, self.device, shift=cfg.augment_shift, rotate=cfg.augment_rotate)
+        self.data = TrainingData(datasets, self.pconf, self.device, shift=cfg.augment_shift,
+                                 rotate=cfg.augment_rotate, train_on=cfg.train_on)
         if start:
             change = fingerprint_change(start.get("fingerprint"), self.data.fingerprint)
             if change:
@@ -257,12 +264,16 @@ class Trainer:
                 self.policy, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         self.meta = {"dataset": str(dataset_path), "fingerprint": self.data.fingerprint, "layout": layout,
                      **dataset_meta(ds)}
+        if len(paths) > 1:
+            self.meta["datasets"] = [str(p) for p in paths]
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.log = RunLog(self.run_dir, cfg, resume) if self.rank == 0 else None
         if self.rank == 0:
             resolved = {"dataset": self.meta, "policy": self.pconf.to_dict(),
                         "train": {**asdict(cfg), "epochs": self.epochs, "steps_per_epoch": self.steps_per_epoch,
-                                  "total_steps": self.total_steps, "eval_every": self.eval_every},
+                                  "total_steps": self.total_steps, "eval_every": self.eval_every,
+                                  "windows": len(self.data), "windows_available": self.data.windows_available,
+                                  "human_frames": int(self.data.human.sum()), "frames": int(len(self.data.human))},
                         "world_size": self.world, "device": str(self.device)}
             (self.run_dir / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
 
@@ -368,8 +379,43 @@ class Trainer:
                 "best_success_rate": best, "wall_s": time.perf_counter() - t_start, "checkpoint": str(self.ckpt_path)}
 
 
+#: What every dataset of one run must share with the first (the layout is checked separately).
+SHARED_META = ("control_hz", "action_mode", "crop_box", "home_rotation", "point_cloud_processing")
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equal metadata values (numbers and arrays of numbers within float tolerance)."""
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        try:
+            return np.shape(a) == np.shape(b) and bool(np.allclose(np.asarray(a, float), np.asarray(b, float)))
+        except (TypeError, ValueError):
+            return a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return bool(np.isclose(a, b))
+    return a == b
+
+
+def _check_compatible(datasets: list[Dataset], layout: dict[str, Any]) -> None:
+    """Several datasets train as one only when they were recorded alike: the same layout and cloud processing."""
+    first = datasets[0]
+    ref = dataset_meta(first)
+    for d in datasets[1:]:
+        other = dataset_layout(d)
+        if other != layout:
+            diff = [k for k in layout if layout[k] != other.get(k)]
+            raise TrainingError(f"{d.path} has another layout than {first.path} ({', '.join(diff)}: "
+                                f"{[other[k] for k in diff]} vs {[layout[k] for k in diff]}); train on datasets of "
+                                f"one robot and task")
+        m = dataset_meta(d)
+        diff = [k for k in SHARED_META if m.get(k) is not None and ref.get(k) is not None and not _same(m[k], ref[k])]
+        if diff:
+            raise TrainingError(f"{d.path} was recorded differently from {first.path} ({', '.join(diff)} differ): "
+                                f"a policy must see at deployment what every dataset showed it; re-record, or "
+                                f"rewrite the clouds with dp3-dataset reprocess")
+
+
 def train(
-    dataset_path: str,
+    dataset_path: str | list[str],
     run_dir: str | os.PathLike,
     policy_config: dict[str, Any] | None = None,
     cfg: TrainConfig | None = None,

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import textwrap
+from pathlib import Path
+
 import numpy as np
 
 META = {
@@ -34,3 +37,31 @@ def episode(seed: int, length: int = 20, points: int = 64, img: bool = True) -> 
     if img:
         out["img"] = rng.integers(0, 255, (length, 12, 16, 3), dtype=np.uint8)
     return out
+
+
+ZARR2 = Path(__file__).resolve().parents[1] / ".venv-zarr2" / "bin" / "python"
+#: Not the official code (it is not on PyPI and tests fetch nothing): our reading of what the official
+#: `ReplayBuffer.copy_from_path(path, keys=...)` does with its numpy backend, run under the zarr 2.12 /
+#: numcodecs 0.11 that its INSTALL.md pins. Reproduced: `zarr.open(path, "r")` of the store with zarr 2's format
+#: auto-detection and codecs; every `meta/` array read into numpy (0-d arrays as scalars); each requested `data/`
+#: key read whole; the invariant `ReplayBuffer.__init__` asserts (every key's first dimension equals
+#: `episode_ends[-1]`). Not reproduced: its re-chunking and re-compression into memory, which change no values.
+OFFICIAL_LOADER = textwrap.dedent(
+    """
+    # The official ReplayBuffer.copy_from_path(path, keys=...) numpy-backend semantics, with zarr 2.x calls.
+    import sys, json, zarr, numpy as np
+    path, keys = sys.argv[1], sys.argv[2].split(",")
+    src = zarr.open(path, "r")
+    meta = {}
+    for key, value in src["meta"].items():
+        meta[key] = np.array(value) if len(value.shape) == 0 else value[:]
+    data = {key: src["data"][key][:] for key in keys}
+    ends = meta["episode_ends"]
+    for key, value in data.items():
+        assert value.shape[0] == ends[-1], (key, value.shape, ends[-1])
+    print(json.dumps({"zarr": zarr.__version__, "n_episodes": len(ends),
+                      "lengths": np.diff(np.concatenate([[0], ends])).tolist(),
+                      "sums": {k: float(np.asarray(v, dtype=np.float64).sum()) for k, v in data.items()},
+                      "meta": sorted(meta)}))
+    """
+)

@@ -14,7 +14,7 @@ import numcodecs
 import numpy as np
 import pytest
 import zarr
-from helpers import META, episode
+from helpers import META, OFFICIAL_LOADER, ZARR2, episode
 
 from dp3_toolkit.dataset.errors import CorruptDatasetError, IncompatibleDatasetError, InvalidEpisodeError, NotADatasetError
 from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
@@ -112,7 +112,7 @@ _WRITER = textwrap.dedent(
     """
     import sys, time
     sys.path.insert(0, {tests!r})
-    from helpers import META, episode
+    from helpers import META, OFFICIAL_LOADER, ZARR2, episode
     from dp3_toolkit.dataset.store import DatasetWriter
     w = DatasetWriter.open_or_create({path!r}, dict(META, num_points=4096))
     print("ready", flush=True)
@@ -214,34 +214,6 @@ def test_reads_official_layout_with_sensible_defaults(tmp_path):
     windows = SequenceWindows(ds, ["point_cloud", "state", "action"], horizon=4, pad_before=1, pad_after=2)
     assert len(windows) == (20 - 4 + 3 + 1) + (30 - 4 + 3 + 1)
     assert validate(path) == []
-
-
-ZARR2 = ROOT / ".venv-zarr2" / "bin" / "python"
-#: Not the official code (it is not on PyPI and tests fetch nothing): our reading of what the official
-#: `ReplayBuffer.copy_from_path(path, keys=...)` does with its numpy backend, run under the zarr 2.12 /
-#: numcodecs 0.11 that its INSTALL.md pins. Reproduced: `zarr.open(path, "r")` of the store with zarr 2's format
-#: auto-detection and codecs; every `meta/` array read into numpy (0-d arrays as scalars); each requested `data/`
-#: key read whole; the invariant `ReplayBuffer.__init__` asserts (every key's first dimension equals
-#: `episode_ends[-1]`). Not reproduced: its re-chunking and re-compression into memory, which change no values.
-OFFICIAL_LOADER = textwrap.dedent(
-    """
-    # The official ReplayBuffer.copy_from_path(path, keys=...) numpy-backend semantics, with zarr 2.x calls.
-    import sys, json, zarr, numpy as np
-    path, keys = sys.argv[1], sys.argv[2].split(",")
-    src = zarr.open(path, "r")
-    meta = {}
-    for key, value in src["meta"].items():
-        meta[key] = np.array(value) if len(value.shape) == 0 else value[:]
-    data = {key: src["data"][key][:] for key in keys}
-    ends = meta["episode_ends"]
-    for key, value in data.items():
-        assert value.shape[0] == ends[-1], (key, value.shape, ends[-1])
-    print(json.dumps({"zarr": zarr.__version__, "n_episodes": len(ends),
-                      "lengths": np.diff(np.concatenate([[0], ends])).tolist(),
-                      "sums": {k: float(np.asarray(v, dtype=np.float64).sum()) for k, v in data.items()},
-                      "meta": sorted(meta)}))
-    """
-)
 
 
 @pytest.mark.skipif(not ZARR2.exists(), reason=".venv-zarr2 (zarr 2.12 + numcodecs 0.11) is made by .ci/setup.sh --test")

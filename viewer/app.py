@@ -38,6 +38,7 @@ from dp3_toolkit.collect.sim.scene3d import (
     frame_workcell,
     matrix_to_wxyz,
 )
+from dp3_toolkit.dataset import interventions
 from dp3_toolkit.dataset.pointcloud import CropBox, backproject, processing_from_attrs
 from dp3_toolkit.dataset.store import Dataset
 from dp3_toolkit.dataset.tools import moving_camera_pose
@@ -150,7 +151,24 @@ class DatasetViewer:
     def _episode_label(self, i: int) -> str:
         e = self.ds.episode_info(i)
         ok = "ok" if e.success else "failed"
-        return f"{i} · {e.length} frames · {ok}"
+        takeovers = ""
+        if self._takeovers is not None and self._takeovers["per_episode"][i]["takeovers"]:
+            takeovers = f" · {self._takeovers['per_episode'][i]['takeovers']} takeover(s)"
+        return f"{i} · {e.length} frames · {ok}{takeovers}"
+
+    def takeover_timeline(self, t: int, width: int = 60) -> str:
+        """The episode's frames as a strip — █ the operator drove, · the policy — with ▲ under the current frame,
+        and the takeover segments by frame number."""
+        flags = np.asarray(self.frames[interventions.KEY]).astype(bool)
+        n = len(flags)
+        cells = [flags[int(k * n / width): max(int((k + 1) * n / width), int(k * n / width) + 1)].any()
+                 for k in range(min(width, n))]
+        strip = "".join("█" if c else "·" for c in cells)
+        mark = " " * int(t * len(cells) / max(n, 1)) + "▲"
+        segs = interventions.segments(flags)
+        listed = ", ".join(f"{a}–{b - 1}" for a, b in segs) or "none"
+        return (f"**takeovers**: {len(segs)} ({int(flags.sum())} of {n} frames by the operator): frames {listed}\n\n"
+                f"`{strip}`  \n`{mark}`")
 
     def _build_gui(self) -> None:
         gui = self.server.gui
@@ -162,6 +180,7 @@ class DatasetViewer:
             gui.add_markdown(f"camera placed by `{self.calibration_path}` ({self.calibration.setup}, "
                              f"{self.calibration.date}, hand–eye {r.get('hand_eye_mm', float('nan')):.2f} mm): the "
                              f"frustum and the grey uncropped depth use it; the stored clouds keep the recording's")
+        self._takeovers = interventions.summary(self.ds)
         labels = [self._episode_label(i) for i in range(self.ds.n_episodes)]
         self.labels = labels
         self.episode_dd = gui.add_dropdown("Episode", labels, initial_value=labels[0])
@@ -172,6 +191,7 @@ class DatasetViewer:
         self.play_button.on_click(lambda _e: self.toggle_play())
         self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
         self.info_md = gui.add_markdown("")
+        self.takeover_md = gui.add_markdown("") if self._takeovers is not None else None
         with gui.add_folder("Display"):
             self.point_size = gui.add_slider("Point size", min=0.001, max=0.03, step=0.001, initial_value=0.006)
             self.point_size.on_update(lambda _e: self._set_point_size())
@@ -383,14 +403,20 @@ class DatasetViewer:
             e = self.ds.episode_info(self.episode_index)
             ts = f.get("timestamp")
             when = f" · t = {float(ts):.2f} s" if ts is not None else ""
+            who = ""
+            if interventions.KEY in f:
+                who = " · **driven by the operator**" if f[interventions.KEY] else " · driven by the policy"
+                self.takeover_md.content = self.takeover_timeline(t)
             self.info_md.content = (f"episode {e.index} · frame {t + 1}/{self.length}{when} · seed {e.seed} · "
                                     f"{'success' if e.success else 'failed'} · {e.source or 'unknown source'} · "
-                                    f"{self.cloud.count} points")
+                                    f"{self.cloud.count} points{who}")
 
     def _plan(self, t: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The chunk planned at frame ``t`` (the policy's, or the recorded one in effect) and the frames its (H, Da)
         values belong to: value j is for frame ``plan_frame − (To − 1) + j`` (may lie outside the episode)."""
         to = self.plan_obs_steps
+        if interventions.KEY in self.frames and self.frames[interventions.KEY][t] and self.policy is None:
+            return None  # the operator drove this frame: no plan was executed
         if self.policy is not None:
             p = self.policy
             p.reset()

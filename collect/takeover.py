@@ -1,0 +1,315 @@
+"""Operators for taking over from a running policy: who drives the robot when a human (or, in simulation, the task's
+expert standing in for one) takes control in ``dp3-deploy``, and back.
+
+An `Operator` is polled once per control step by the deployment loop. `requests()` says whether the operator asked
+to take over or hand back since the last step (a key, a device button, or — for the expert — the intervention rule);
+`begin(state, home)` starts a takeover at the robot's current TCP pose and tool (bumpless: the target is where the
+robot is); `command(state, dt)` gives the step's action in the dataset's layout (TCP position, rotation vector
+relative to ``home``, tool). The loop keeps the safety layer in force and restarts the policy's observation history
+when control comes back.
+
+- `KeyboardOperator`: the keyboard teleop keys (I/K J/L U/O, R/F T/G Y/H, space/C/V for the tool); Enter takes over
+  and hands back.
+- `DeviceOperator`: a SpaceMouse or gamepad (`device_teleop.DeviceTeleop`); its start · save button takes over and
+  hands back, its tool and clutch buttons work as when recording.
+- `HandOperator`: hand tracking on the simulated workcell (`hand_teleop`); Enter takes over and hands back.
+- `ExpertOperator`: simulation only — the task's scripted expert, restarted from the current state when it takes
+  over, and `InterventionRule`, which decides when: the TCP further than ``distance`` from the expert's plan for
+  ``patience`` steps, the TCP stuck (less than ``stuck_distance`` of motion over ``stuck_steps`` steps), or no
+  success by ``stall`` of the episode's steps.
+"""
+
+from __future__ import annotations
+
+import threading
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dp3_toolkit.collect.device_teleop import DeviceTeleop
+from dp3_toolkit.collect.rotations import matrix_to_rotvec
+from dp3_toolkit.collect.teleop import COMMAND_KEYS, MOTION_KEYS, HeldKeys, TeleopTarget
+
+TAKEOVER_KEY = "enter"
+
+
+def _action(pos: np.ndarray, rot: np.ndarray, tool: np.ndarray, home: np.ndarray) -> np.ndarray:
+    return np.concatenate([pos, matrix_to_rotvec(np.asarray(rot) @ np.asarray(home).T), np.atleast_1d(tool)])
+
+
+class Operator(ABC):
+    """A source of takeover requests and, while it drives, of actions."""
+
+    name = "operator"
+
+    def __init__(self) -> None:
+        self._requests: list[str] = []
+        self._lock = threading.Lock()
+
+    def request_takeover(self) -> None:
+        """Take over (or hand back, when driving): from a key, a browser button or a device button."""
+        with self._lock:
+            self._requests.append("toggle")
+
+    def requests(self, state: Any, step: int) -> list[str]:
+        """The requests since the last step (``toggle``)."""
+        with self._lock:
+            out, self._requests = self._requests, []
+        return out
+
+    def key(self, name: str) -> None:
+        """A key press from the terminal or the browser."""
+        if name == TAKEOVER_KEY:
+            self.request_takeover()
+
+    @abstractmethod
+    def begin(self, state: Any, home: np.ndarray) -> None:
+        """Start driving from the robot's current state."""
+
+    @abstractmethod
+    def command(self, state: Any, dt: float) -> np.ndarray:
+        """This step's action (dataset layout)."""
+
+    def end(self) -> None:
+        """Control went back to the policy."""
+
+    def status_text(self) -> str:
+        return self.name
+
+    def close(self) -> None:
+        """Release the device or source."""
+
+
+class KeyboardOperator(Operator):
+    name = "keyboard"
+
+    def __init__(self, tool_open: np.ndarray, tool_closed: np.ndarray) -> None:
+        super().__init__()
+        self.held = HeldKeys()
+        self.tool_open, self.tool_closed = np.asarray(tool_open, float), np.asarray(tool_closed, float)
+        self.target: TeleopTarget | None = None
+        self._pending: list[str] = []
+
+    def key(self, name: str) -> None:
+        super().key(name)
+        with self._lock:
+            if name in MOTION_KEYS and self.target is not None:
+                if self.held.press(name):
+                    self.target.nudge(name)
+            elif name in COMMAND_KEYS and name not in ("esc", "ctrl-c", "enter"):
+                self._pending.append(COMMAND_KEYS[name])
+
+    def begin(self, state: Any, home: np.ndarray) -> None:
+        closed = bool(np.linalg.norm(np.atleast_1d(state.tool) - self.tool_closed)
+                      < np.linalg.norm(np.atleast_1d(state.tool) - self.tool_open))
+        with self._lock:
+            self.target = TeleopTarget(np.array(state.tcp_position, float), np.array(state.tcp_rotation, float),
+                                       self.tool_open, self.tool_closed, closed=closed)
+            self._pending.clear()
+        self.home = np.asarray(home, float)
+
+    def command(self, state: Any, dt: float) -> np.ndarray:
+        with self._lock:
+            for c in self._pending:
+                self.target.command(c)
+            self._pending.clear()
+            self.target.integrate(self.held.held(), dt)
+            return _action(self.target.position, self.target.rotation, self.target.tool, self.home)
+
+
+class DeviceOperator(Operator):
+    name = "device"
+
+    def __init__(self, teleop: DeviceTeleop, tool_open: np.ndarray, tool_closed: np.ndarray) -> None:
+        super().__init__()
+        self.teleop = teleop
+        self.name = teleop.device.name
+        self.tool_open, self.tool_closed = np.asarray(tool_open, float), np.asarray(tool_closed, float)
+        self.target: TeleopTarget | None = None
+        self.home = np.eye(3)
+        self._driving = False
+        self._idle = TeleopTarget(np.zeros(3), np.eye(3), self.tool_open, self.tool_closed)
+
+    def requests(self, state: Any, step: int) -> list[str]:
+        if not self._driving:  # read the buttons (only the takeover button counts) without moving anything
+            self._idle.position, self._idle.rotation = np.array(state.tcp_position), np.array(state.tcp_rotation)
+            for c in self.teleop.step(self._idle, 0.0, self.home):
+                if c == "start_save":
+                    self.request_takeover()
+        return super().requests(state, step)
+
+    def begin(self, state: Any, home: np.ndarray) -> None:
+        self.home = np.asarray(home, float)
+        closed = bool(np.linalg.norm(np.atleast_1d(state.tool) - self.tool_closed)
+                      < np.linalg.norm(np.atleast_1d(state.tool) - self.tool_open))
+        self.target = TeleopTarget(np.array(state.tcp_position, float), np.array(state.tcp_rotation, float),
+                                   self.tool_open, self.tool_closed, closed=closed)
+        self._driving = True
+
+    def command(self, state: Any, dt: float) -> np.ndarray:
+        for c in self.teleop.step(self.target, dt, self.home):
+            if c == "start_save":
+                self.request_takeover()
+            elif c == "toggle_tool":
+                self.target.command(c)
+        return _action(self.target.position, self.target.rotation, self.target.tool, self.home)
+
+    def end(self) -> None:
+        self._driving = False
+
+    def status_text(self) -> str:
+        return self.teleop.status_text()
+
+    def close(self) -> None:
+        self.teleop.device.close()
+
+
+class HandOperator(Operator):
+    """Hand tracking through a `hand_teleop` driver on the simulated workcell's task."""
+
+    name = "hand"
+
+    def __init__(self, driver: Any) -> None:
+        super().__init__()
+        self.driver = driver
+
+    def begin(self, state: Any, home: np.ndarray) -> None:
+        self.driver.reset()  # anchors the wrist at the robot's current pose and hand
+
+    def command(self, state: Any, dt: float) -> np.ndarray:
+        return np.asarray(self.driver.action(), float)
+
+    def status_text(self) -> str:
+        return "hand " + ("tracked" if self.driver.tracked else "LOST: holding")
+
+    def close(self) -> None:
+        self.driver.close()
+
+
+@dataclass
+class InterventionRule:
+    """When the stand-in operator takes over: the TCP more than ``distance`` m from the expert's plan (the polyline
+    through its waypoints, planned from the current scene) for ``patience`` consecutive steps; the TCP moving less
+    than ``stuck_distance`` m over the last ``stuck_steps`` steps with the task unsolved (no progress); or the task
+    not solved after ``stall`` × the episode's steps."""
+
+    distance: float = 0.04
+    patience: int = 3
+    stuck_distance: float = 0.01
+    stuck_steps: int = 10
+    stall: float = 0.7
+
+
+class ExpertOperator(Operator):
+    """The task's scripted expert standing in for the operator (simulation): it takes over when the rule fires and
+    drives to the end of the rollout, restarted from the state it finds."""
+
+    name = "expert"
+
+    def __init__(self, task: Any, rule: InterventionRule | None = None, max_steps: int | None = None) -> None:
+        super().__init__()
+        self.task = task
+        self.rule = rule or InterventionRule()
+        self.max_steps = int(max_steps or task.max_steps)
+        self.expert = task.make_expert()
+        self._off = 0
+        self._trail: list[np.ndarray] = []
+        self._driving = False
+        self.reason = ""
+
+    def plan_path(self) -> np.ndarray:
+        """The expert's waypoints planned from the current scene, from the TCP's episode start."""
+        probe = self.task.make_expert()
+        probe.reset()
+        points = [probe._start[0]]
+        for phase in getattr(probe, "_phases", []):
+            points.append(np.asarray(phase()[0], float))
+        return np.asarray(points)
+
+    def deviation(self) -> float:
+        p, _ = self.task.tcp_pose()
+        path = self.plan_path()
+        if len(path) < 2:
+            return 0.0
+        a, b = path[:-1], path[1:]
+        ab = b - a
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+        return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+    def requests(self, state: Any, step: int) -> list[str]:
+        out = super().requests(state, step)
+        if self._driving or out:
+            return out
+        if step == 0:
+            self._off, self._trail = 0, []
+        dev = self.deviation()
+        self._off = self._off + 1 if dev > self.rule.distance else 0
+        if self._off >= self.rule.patience:
+            self.reason = f"{dev * 100:.1f} cm off the expert's plan for {self._off} steps"
+            return ["toggle"]
+        self._trail.append(self.task.tcp_pose()[0])
+        n = self.rule.stuck_steps
+        if len(self._trail) > n and not self.task.is_success():
+            moved = float(np.linalg.norm(self._trail[-1] - self._trail[-1 - n]))
+            if moved < self.rule.stuck_distance:
+                self.reason = f"stuck: the TCP moved {moved * 100:.1f} cm in {n} steps"
+                return ["toggle"]
+        if step >= self.rule.stall * self.max_steps and not self.task.is_success():
+            self.reason = f"no success after {step} of {self.max_steps} steps"
+            return ["toggle"]
+        return []
+
+    def begin(self, state: Any, home: np.ndarray) -> None:
+        self.expert.reset()  # plans from the current state: the tool where it is, the objects where they are
+        self._driving = True
+
+    def command(self, state: Any, dt: float) -> np.ndarray:
+        return np.asarray(self.expert.act(), float)
+
+    def end(self) -> None:
+        self._driving = False
+
+    def reset(self) -> None:
+        """A new rollout."""
+        self._driving, self._off, self._trail, self.reason = False, 0, [], ""
+
+    def status_text(self) -> str:
+        return f"expert ({self.reason})" if self.reason else "expert"
+
+
+KINDS = ("keyboard", "spacemouse", "gamepad", "hand", "expert")
+
+
+def make_operator(kind: str, robot: Any, task: Any = None, device: str = "auto", hand_source: str | None = None,
+                  rule: InterventionRule | None = None, max_steps: int | None = None) -> Operator:
+    """The operator a ``--takeover`` value names, for ``robot`` (its tool range) and, in simulation, ``task`` (the
+    expert's and hand tracking's view of the workcell). Refuses what needs the simulator without one."""
+    from dp3_toolkit.collect.errors import WorkcellError
+
+    lo, hi = np.asarray(robot.tool_low, float), np.asarray(robot.tool_high, float)
+    if kind == "keyboard":
+        return KeyboardOperator(tool_open=hi, tool_closed=lo)
+    if kind in ("spacemouse", "gamepad"):
+        from dp3_toolkit.collect.hardware.devices import open_device
+
+        dev = open_device(kind, device)
+        dev.start()
+        return DeviceOperator(DeviceTeleop(dev), tool_open=hi, tool_closed=lo)
+    if kind not in KINDS:
+        raise WorkcellError(f"unknown takeover {kind!r}: use {', '.join(KINDS)}")
+    if task is None:
+        raise WorkcellError(f"--takeover {kind} needs the simulated robot in this process (--robot sim, without "
+                            f"--realtime): " + ("the expert reads the simulator's state" if kind == "expert" else
+                                                "hand tracking retargets onto the workcell's model; on a real arm "
+                                                "take over with the keyboard, a SpaceMouse or a gamepad"))
+    if kind == "hand":
+        from dp3_toolkit.collect.hand_teleop import make_hand_driver
+        from dp3_toolkit.retarget import RetargetError, open_source
+
+        try:
+            return HandOperator(make_hand_driver(task, open_source(hand_source or "webcam:0")))
+        except RetargetError as exc:
+            raise WorkcellError(f"--hand-source {hand_source or 'webcam:0'}: {exc}") from exc
+    return ExpertOperator(task, rule, max_steps=max_steps)

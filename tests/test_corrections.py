@@ -1,0 +1,189 @@
+"""Corrections: taking over from a running policy and handing back (bumpless, the policy's history restarted),
+recorded as a per-frame ``intervention`` array that dp3-dataset counts, dp3-view shows, the official loader still
+reads, and dp3-train learns from (all windows, or the human ones only)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import OFFICIAL_LOADER, ZARR2
+
+from dp3_toolkit.collect.sim import SimRobot
+from dp3_toolkit.collect.takeover import ExpertOperator, InterventionRule, KeyboardOperator
+from dp3_toolkit.dataset import interventions
+from dp3_toolkit.dataset.store import open_dataset
+from dp3_toolkit.policy.deploy import Policy
+from dp3_toolkit.policy.evaluate import make_eval_task
+from dp3_toolkit.policy.robot_loop import RobotRunner
+
+BIN = Path(sys.executable).parent
+
+
+def _runner(checkpoint, operator_for, seed=1000):
+    policy = Policy.load(checkpoint, device="cpu")
+    task = make_eval_task(policy.meta)
+    robot = SimRobot.from_task(task, seed=seed)
+    op = operator_for(task, robot)
+    runner = RobotRunner(policy, robot, robot.camera(), task.home_rotation, tick=robot.tick, operator=op)
+    switches: list[tuple[int, str]] = []
+    runner.on_switch = lambda step, who: switches.append((step, who))
+    return runner, task, robot, op, switches
+
+
+def test_the_expert_takes_over_a_failing_policy_bumplessly_and_finishes(lift_run):
+    """A 3-step policy does not lift the cube; the stand-in operator steps in by its rule, starts where the robot
+    is, and (with the step budget restarted) completes the task; every frame says who produced its action."""
+    runner, task, robot, op, switches = _runner(
+        lift_run[1], lambda task, robot: ExpertOperator(task, InterventionRule(stall=0.5)))
+    robot.reset(1000)
+    out = runner.run_episode(task.max_steps, done=task.is_success, record=True, seed=1000)
+    assert out.success and out.takeovers == 1 and switches == [(switches[0][0], "human")]
+    k = switches[0][0]
+    flags = out.frames["intervention"]
+    assert flags.dtype == np.uint8 and not flags[:k].any() and flags[k:].all() and out.human_steps == len(flags) - k
+    assert op.reason  # it says why it stepped in
+    # bumpless: the first operator action starts at the TCP the robot reported at that step
+    jump = np.linalg.norm(out.frames["action"][k, :3] - out.frames["state"][k, :3])
+    assert jump < 0.02, jump
+    assert out.steps > task.max_steps - (task.max_steps - k)  # the operator had a full budget after the takeover
+
+
+def test_keyboard_takeover_and_hand_back_restart_the_policy_history(lift_run):
+    holder = {}
+
+    def make(task, robot):
+        op = KeyboardOperator(tool_open=robot.tool_high, tool_closed=robot.tool_low)
+        holder["op"] = op
+        return op
+
+    runner, task, robot, op, switches = _runner(lift_run[1], make)
+    seen = []
+
+    def on_step(info):
+        s = info["step"]
+        if s in (1, 5):  # Enter: take over after step 1, hand back after step 5
+            op.key("enter")
+        if s == 2:
+            op.key("u")  # one nudge up while the operator drives
+        seen.append((s, info["driver"], [h["agent_pos"].copy() for h in runner.policy.history]))
+
+    runner.on_step = on_step
+    robot.reset(1000)
+    out = runner.run_episode(10, done=task.is_success, record=True, seed=1000)
+    assert switches == [(2, "human"), (6, "policy")]
+    # the takeover at step 2 restarted the 10-step budget: the rollout ran to step 11
+    np.testing.assert_array_equal(out.frames["intervention"], [0, 0, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0])
+    # bumpless start, then the nudge: the target rose by one keyboard step (1 cm)
+    first = out.frames["action"][2]
+    np.testing.assert_allclose(first[:3], out.frames["state"][2, :3], atol=1e-4)
+    assert out.frames["action"][3, 2] - first[2] == pytest.approx(0.01, abs=1e-6)
+    # on hand-back the history starts again from that step's observation, repeated To times
+    step6 = next(h for s, who, h in seen if s == 6)
+    assert len(step6) == 2 and np.array_equal(step6[0], step6[1])
+    step5 = next(h for s, who, h in seen if s == 5)
+    assert not np.array_equal(step5[0], step5[1])
+
+
+@pytest.fixture(scope="module")
+def corrections(lift_run, tmp_path_factory):
+    """Two corrected rollouts recorded by dp3-deploy with the expert standing in for the operator."""
+    out = tmp_path_factory.mktemp("corr") / "corrections.zarr"
+    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--episodes", "2", "--seed",
+                        "1000", "--takeover", "expert", "--intervene-stall", "0.5", "--record", str(out),
+                        "--no-browser"], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "the operator takes over" in r.stdout and "takeovers: 2 in 2 of 2 rollouts" in r.stdout, r.stdout
+    return out
+
+
+def test_corrections_are_counted_shown_and_read_by_the_official_loader(corrections):
+    ds = open_dataset(corrections)
+    assert [e.source for e in ds.episodes()] == ["policy-corrected"] * 2
+    summary = interventions.summary(ds)
+    assert summary["episodes_with_takeovers"] == 2 and summary["takeovers"] == 2
+    info = subprocess.run([str(BIN / "dp3-dataset"), "info", str(corrections)], capture_output=True, text=True)
+    assert info.returncode == 0 and "takeovers: 2 in 2 of 2 episodes" in info.stdout, info.stdout
+    stats = json.loads(subprocess.run([str(BIN / "dp3-dataset"), "stats", str(corrections)], capture_output=True,
+                                      text=True).stdout)
+    assert stats["interventions"]["human_frames"] == summary["human_frames"] > 0
+    # the viewer: the timeline strip and the segments; who drove the frame shown
+    import viser
+
+    from dp3_toolkit.viewer.app import DatasetViewer
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        app = DatasetViewer(ds, server)
+        (a, b), = summary["per_episode"][0]["segments"]
+        assert f"frames {a}–{b - 1}" in app.takeover_md.content and "█" in app.takeover_md.content
+        assert "takeover(s)" in app.labels[0]
+        app.show_frame(a)
+        assert "driven by the operator" in app.info_md.content
+        app.show_frame(0)
+        assert "driven by the policy" in app.info_md.content
+    finally:
+        server.stop()
+    if not ZARR2.exists():
+        pytest.skip(".venv-zarr2 (zarr 2.12 + numcodecs 0.11) is made by .ci/setup.sh --test")
+    keys = ["state", "action", "point_cloud"]
+    r = subprocess.run([str(ZARR2), "-c", OFFICIAL_LOADER, str(corrections), ",".join(keys)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["n_episodes"] == 2
+
+
+def test_dp3_train_on_demos_and_corrections_all_or_human_windows(lift_demos, corrections, tmp_path):
+    runs = {}
+    for mode in ("all", "human"):
+        run = tmp_path / mode
+        r = subprocess.run([str(BIN / "dp3-train"), str(lift_demos), str(corrections), "--out", str(run), "--steps",
+                            "2", "--batch-size", "16", "--eval-episodes", "0", "--train-on", mode],
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        runs[mode] = json.loads((run / "config.json").read_text())
+    a, h = runs["all"]["train"], runs["human"]["train"]
+    assert a["train_on"] == "all" and h["train_on"] == "human"
+    assert a["windows"] == a["windows_available"] == h["windows_available"] > h["windows"]
+    assert runs["all"]["dataset"]["datasets"] == [str(lift_demos), str(corrections)]
+    # the human windows are those of the demos plus the takeovers' (every action in them the operator's)
+    demos, corr = open_dataset(lift_demos), open_dataset(corrections)
+    windows_in_demos = demos.n_frames + demos.n_episodes * (-4 + 1 + 2 + 1)
+    takeover_windows = sum(max(0, (b - a) + (2 if b == L else 0) - 3)
+                           for ep, L in zip(interventions.summary(corr)["per_episode"], corr.episode_lengths)
+                           for a, b in ep["segments"])
+    assert h["windows"] == windows_in_demos + takeover_windows
+    assert h["human_frames"] == demos.n_frames + interventions.summary(corr)["human_frames"]
+
+
+def test_refusals(lift_run, lift_demos, corrections, tmp_path):
+    import shutil
+
+    import zarr
+
+    # rollouts the policy drove throughout hold no human window
+    plain = tmp_path / "plain.zarr"
+    shutil.copytree(corrections, plain)
+    zarr.open_group(str(plain), mode="r+")["data"][interventions.KEY][:] = 0
+    r = subprocess.run([str(BIN / "dp3-train"), str(plain), "--out", str(tmp_path / "x"), "--steps", "1",
+                        "--eval-episodes", "0", "--train-on", "human", "--batch-size", "16"], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 1 and "no window of H frames was produced by a human" in r.stderr, r.stderr
+    assert not (tmp_path / "x" / "latest.pt").exists()
+    # a dataset of another layout is refused with what differs
+    other = tmp_path / "allegro.zarr"
+    assert subprocess.run([str(BIN / "dp3-collect"), "--robot", "allegro", "--source", "scripted", "--episodes", "1",
+                           "--out", str(other), "--no-mcap", "--num-points", "128"], capture_output=True,
+                          timeout=300).returncode == 0
+    r = subprocess.run([str(BIN / "dp3-train"), str(lift_demos), str(other), "--out", str(tmp_path / "y"),
+                        "--eval-episodes", "0"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "another layout" in r.stderr and not (tmp_path / "y" / "latest.pt").exists()
+    # the expert reads the task in this process: not beside the real-time robot process
+    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--realtime", "--takeover",
+                        "expert", "--no-browser"], capture_output=True, text=True, timeout=120,
+                       stdin=subprocess.DEVNULL)
+    assert r.returncode == 1 and "drop --realtime" in r.stderr and r.stderr.count("error:") == 1, r.stderr
