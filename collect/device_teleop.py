@@ -74,7 +74,8 @@ class ButtonMap:
         return rows
 
 
-SPACEMOUSE_TWO_BUTTONS = ButtonMap(tap={"left": "toggle_tool", "right": "start_save"}, hold={"right": "discard"},
+SPACEMOUSE_TWO_BUTTONS = ButtonMap(tap={"left": "toggle_tool", "right": "start_save"},
+                                   hold={"right": "discard", "left": "reset"},
                                    chord={frozenset({"left", "right"}): "clutch"})
 SPACEMOUSE_PRO = ButtonMap(
     press={"1": "discard", "2": "rerecord", "3": "reset", "4": "frame", "esc": "quit", "t": "lock_translation",

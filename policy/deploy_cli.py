@@ -103,6 +103,11 @@ def _run(args: argparse.Namespace) -> int:
         raise DatasetError(f"{args.record} already exists; --record writes a new dataset, choose another path")
     if args.threads <= 0:
         raise ValueError(f"--threads must be positive, got {args.threads}")
+    if args.takeover in ("hand", "expert") and (args.realtime or args.robot.split(":")[0] != "sim"):
+        raise ValueError(f"--takeover {args.takeover} reads the simulated task in this process: use --robot sim "
+                         f"without --realtime" + ("" if args.takeover == "expert" else
+                                                  "; on a real arm take over with the keyboard, a SpaceMouse or a "
+                                                  "gamepad"))
     import torch
 
     torch.set_num_threads(args.threads)
@@ -247,8 +252,6 @@ def _operator(args, robot, task, sim: bool):
     from dp3_toolkit.collect import takeover
 
     in_process = task if sim and not args.realtime else None
-    if args.realtime and args.takeover in ("hand", "expert"):
-        raise ValueError(f"--takeover {args.takeover} reads the task in this process: drop --realtime")
     rule = takeover.InterventionRule(distance=args.intervene_distance, patience=args.intervene_patience,
                                      stall=args.intervene_stall)
     return takeover.make_operator(args.takeover, robot, in_process, device=args.takeover_device,

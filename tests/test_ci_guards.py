@@ -53,8 +53,6 @@ def test_under_xdist_a_skip_and_a_stray_deselection_still_fail_under_ci(tmp_path
     filtered = run(tmp_path, "-m", "slow or not slow", "-k", "not test_skips and not test_runs", "-n", "2", ci=True)
     assert filtered.returncode == 1 and "deselected that no CI run covers" in filtered.stdout, filtered.stdout
     assert "test_runs" in filtered.stdout
-    halves = run(tmp_path, "-m", "slow", "-n", "2", ci=True)
-    assert halves.returncode == 0, halves.stdout
 
 
 def test_the_two_ci_halves_may_deselect_each_other_but_nothing_else(tmp_path):

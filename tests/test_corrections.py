@@ -174,16 +174,17 @@ def test_refusals(lift_run, lift_demos, corrections, tmp_path):
                        text=True, timeout=300)
     assert r.returncode == 1 and "no window of H frames was produced by a human" in r.stderr, r.stderr
     assert not (tmp_path / "x" / "latest.pt").exists()
-    # a dataset of another layout is refused with what differs
-    other = tmp_path / "allegro.zarr"
-    assert subprocess.run([str(BIN / "dp3-collect"), "--robot", "allegro", "--source", "scripted", "--episodes", "1",
-                           "--out", str(other), "--no-mcap", "--num-points", "128"], capture_output=True,
-                          timeout=300).returncode == 0
+    # a dataset of another layout (its state channels named otherwise) is refused with what differs
+    other = tmp_path / "renamed.zarr"
+    shutil.copytree(lift_demos, other)
+    root = zarr.open_group(str(other), mode="r+")
+    root.attrs["state_names"] = ["s" + n for n in root.attrs["state_names"]]
     r = subprocess.run([str(BIN / "dp3-train"), str(lift_demos), str(other), "--out", str(tmp_path / "y"),
                         "--eval-episodes", "0"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1 and "another layout" in r.stderr and not (tmp_path / "y" / "latest.pt").exists()
+    assert r.returncode == 1 and "another layout" in r.stderr and "state_names" in r.stderr
+    assert not (tmp_path / "y" / "latest.pt").exists()
     # the expert reads the task in this process: not beside the real-time robot process
     r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--realtime", "--takeover",
                         "expert", "--no-browser"], capture_output=True, text=True, timeout=120,
                        stdin=subprocess.DEVNULL)
-    assert r.returncode == 1 and "drop --realtime" in r.stderr and r.stderr.count("error:") == 1, r.stderr
+    assert r.returncode == 1 and "without --realtime" in r.stderr and r.stderr.count("error:") == 1, r.stderr

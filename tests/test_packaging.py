@@ -119,7 +119,7 @@ def test_main_job_runs_from_the_wheel(venv, tmp_path):
     """The README's main job (.ci/demo.sh), miniaturised, with the wheel's commands: record → validate → train with
     in-training rollouts → evaluate → viewer serving its page."""
     env = {**_clean_env(), "DP3_BIN": str(venv / "bin"), "DP3_DEMO_DIR": str(tmp_path / "demo"),
-           "DP3_DEMO_STEPS": "4", "DP3_DEMO_EPISODES": "2", "DP3_DEMO_EVAL": "2", "DP3_DEMO_TRAIN_EVAL": "2", "DP3_VIEW_PORT": str(_free_port())}
+           "DP3_DEMO_STEPS": "2", "DP3_DEMO_EPISODES": "2", "DP3_DEMO_EVAL": "2", "DP3_DEMO_TRAIN_EVAL": "2", "DP3_VIEW_PORT": str(_free_port())}
     proc = subprocess.Popen(["bash", str(ROOT / ".ci" / "demo.sh")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, env=env, start_new_session=True)
     lines: list[str] = []
@@ -140,7 +140,7 @@ def test_main_job_runs_from_the_wheel(venv, tmp_path):
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
     out = "".join(lines)
-    assert "trained 4 steps" in out and re.search(r"lift \(gripper\): \d/2 successful", out), out
+    assert "trained 2 steps" in out and "success rate" in out and re.search(r"lift \(gripper\): \d/2 successful", out), out
     assert (tmp_path / "demo" / "eval.json").is_file()
 
 

@@ -191,7 +191,8 @@ def test_buttons_give_the_lifecycle(tmp_path):
     assert at(0.0, {"right"}) == [] and at(0.2, set()) == ["start_save"]  # a tap
     assert at(1.0, {"right"}) == [] and at(1.9, {"right"}) == ["discard"] and at(2.0, set()) == []  # a hold
     assert at(3.0, {"left"}) == [] and at(3.1, set()) == ["toggle_tool"]
-    assert at(4.0, {"left", "right"}) == [] and not t.clutch and at(4.2, set()) == []  # the chord: clutch
+    assert at(3.2, {"left"}) == [] and at(4.1, {"left"}) == ["reset"] and at(4.2, set()) == []
+    assert at(4.5, {"left", "right"}) == [] and not t.clutch and at(4.7, set()) == []  # the chord: clutch
     assert at(5.0, {"left", "right"}) == [] and t.clutch and at(5.2, set()) == []
     # a tap shorter than a control period, both edges between two ticks, still counts
     dev.feed(button_report({"left"}), at=6.0)

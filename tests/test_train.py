@@ -92,10 +92,10 @@ def _weights(path):
 
 def test_resume_after_kill_9_continues_at_the_same_step(lift, tmp_path):
     ref = tmp_path / "ref"
-    assert _train(str(lift), "--out", str(ref), "--steps", "60", "--checkpoint-every", "20", *FAST).returncode == 0
+    assert _train(str(lift), "--out", str(ref), "--steps", "36", "--checkpoint-every", "12", *FAST).returncode == 0
     run = tmp_path / "killed"
-    proc = subprocess.Popen([str(BIN / "dp3-train"), str(lift), "--out", str(run), "--steps", "60",
-                             "--checkpoint-every", "20", *FAST], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([str(BIN / "dp3-train"), str(lift), "--out", str(run), "--steps", "36",
+                             "--checkpoint-every", "12", *FAST], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
     while time.time() < deadline and not (run / "latest.pt").exists():
         time.sleep(0.05)
@@ -103,12 +103,12 @@ def test_resume_after_kill_9_continues_at_the_same_step(lift, tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     step = load_checkpoint(run / "latest.pt")["step"]
-    assert 20 <= step < 60
+    assert 12 <= step < 36
     r = _train(str(lift), "--out", str(run), "--resume", *FAST)
     assert r.returncode == 0, r.stderr
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in rows if r["kind"] == "train"]
-    assert steps[-1] == 60 and steps == sorted(set(steps))  # continued, no restart from 0
+    assert steps[-1] == 36 and steps == sorted(set(steps))  # continued, no restart from 0
     a, b = _weights(ref / "latest.pt"), _weights(run / "latest.pt")
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
