@@ -188,3 +188,26 @@ def test_refusals(lift_run, lift_demos, corrections, tmp_path):
                         "expert", "--no-browser"], capture_output=True, text=True, timeout=120,
                        stdin=subprocess.DEVNULL)
     assert r.returncode == 1 and "without --realtime" in r.stderr and r.stderr.count("error:") == 1, r.stderr
+
+
+def test_the_browser_view_shows_who_drives_and_its_button_takes_over(lift_run):
+    from dp3_toolkit.policy.deploy_view import DeployView
+
+    holder = {}
+
+    def make(task, robot):
+        holder["op"] = KeyboardOperator(tool_open=robot.tool_high, tool_closed=robot.tool_low)
+        return holder["op"]
+
+    runner, task, robot, op, switches = _runner(lift_run[1], make)
+    view = DeployView(runner, robot, port=0, crop=runner.policy.meta.get("crop_box"))
+    try:
+        runner.on_step = lambda info: view.update({**info, "rollout": 0})
+        assert "driving: policy" in view.driver_md.content
+        assert view.takeover_button is not None
+        op.request_takeover()  # what the button's click handler calls
+        robot.reset(1000)
+        runner.run_episode(3, done=task.is_success, seed=1000)
+        assert switches == [(0, "human")] and "driving: human** (keyboard)" in view.driver_md.content
+    finally:
+        view.close()
