@@ -14,9 +14,10 @@ when control comes back.
   hands back, its tool and clutch buttons work as when recording.
 - `HandOperator`: hand tracking on the simulated workcell (`hand_teleop`); Enter takes over and hands back.
 - `ExpertOperator`: simulation only — the task's scripted expert, restarted from the current state when it takes
-  over, and `InterventionRule`, which decides when: the TCP further than ``distance`` from the expert's plan for
-  ``patience`` steps, the TCP stuck (less than ``stuck_distance`` of motion over ``stuck_steps`` steps), or no
-  success by ``stall`` of the episode's steps.
+  over (`WaypointExpert.resume`: at the phase the robot is on, so a held object is not let go), and
+  `InterventionRule`, which decides when: the TCP further than ``distance`` from the expert's plan for ``patience``
+  steps, the arm and the tool standing still (less than ``stuck_distance`` of TCP motion over ``stuck_steps``
+  steps), or no success by ``stall`` of the episode's steps.
 """
 
 from __future__ import annotations
@@ -198,8 +199,8 @@ class InterventionRule:
     distance: float = 0.04
     patience: int = 3
     stuck_distance: float = 0.01
-    stuck_steps: int = 10
-    stall: float = 0.7
+    stuck_steps: int = 15
+    stall: float = 0.9
 
 
 class ExpertOperator(Operator):
@@ -249,12 +250,16 @@ class ExpertOperator(Operator):
         if self._off >= self.rule.patience:
             self.reason = f"{dev * 100:.1f} cm off the expert's plan for {self._off} steps"
             return ["toggle"]
-        self._trail.append(self.task.tcp_pose()[0])
+        self._trail.append(np.concatenate([self.task.tcp_pose()[0], np.atleast_1d(state.tool)]))
         n = self.rule.stuck_steps
         if len(self._trail) > n and not self.task.is_success():
-            moved = float(np.linalg.norm(self._trail[-1] - self._trail[-1 - n]))
-            if moved < self.rule.stuck_distance:
-                self.reason = f"stuck: the TCP moved {moved * 100:.1f} cm in {n} steps"
+            window = np.asarray(self._trail[-1 - n:])
+            moved = float(np.linalg.norm(window[-1, :3] - window[0, :3]))
+            span = np.asarray(self.task.tool_high, float) - np.asarray(self.task.tool_low, float)
+            tool_moved = float(np.max(np.ptp(window[:, 3:], axis=0) / np.maximum(span, 1e-9))) if window.shape[1] > 3 \
+                else 0.0
+            if moved < self.rule.stuck_distance and tool_moved < 0.1:  # neither the arm nor the tool moves
+                self.reason = f"stuck: the TCP moved {moved * 100:.1f} cm and the tool stood still in {n} steps"
                 return ["toggle"]
         if step >= self.rule.stall * self.max_steps and not self.task.is_success():
             self.reason = f"no success after {step} of {self.max_steps} steps"
@@ -262,7 +267,9 @@ class ExpertOperator(Operator):
         return []
 
     def begin(self, state: Any, home: np.ndarray) -> None:
-        self.expert.reset()  # plans from the current state: the tool where it is, the objects where they are
+        # plans from the current state and continues at the phase the robot is on (a grasp is not let go)
+        resume = getattr(self.expert, "resume", None)
+        self.phase = resume() if resume is not None else self.expert.reset()
         self._driving = True
 
     def command(self, state: Any, dt: float) -> np.ndarray:

@@ -71,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--intervene-distance", type=float, default=0.04, metavar="M",
                     help="expert: step in when the TCP is this far from the expert's plan (default 0.04 m) ...")
     tk.add_argument("--intervene-patience", type=int, default=3, metavar="N", help="... for N steps (default 3)")
-    tk.add_argument("--intervene-stall", type=float, default=0.7, metavar="F",
-                    help="expert: also step in when the task is not solved after F of the steps (default 0.7)")
+    tk.add_argument("--intervene-stall", type=float, default=0.9, metavar="F",
+                    help="expert: also step in when the task is not solved after F of the steps (default 0.9)")
     return ap
 
 

@@ -183,3 +183,26 @@ def test_pour_expert_sets_the_bowl_down_away_from_where_it_picked_it_up():
         near_pickup = np.linalg.norm(tcp[:, :2] - (start[:2] + [0.0, -0.055]), axis=1) < 0.03
         first_leave = np.argmin(near_pickup[np.argmax(near_pickup):]) + np.argmax(near_pickup)
         assert not near_pickup[first_leave:].any(), "the expert came back to the pick-up spot"
+
+
+def test_the_expert_takes_over_from_any_state_mid_episode():
+    """`WaypointExpert.resume` continues at the phase the robot is on: from the start it begins at the first phase;
+    with the cube grasped it does not let go; either way the task ends solved."""
+    task = collect.make_task("lift", "gripper", collect.TaskConfig(render=False))
+    task.reset(seed=4)
+    expert = task.make_expert()
+    assert expert.resume() == 0
+    expert.reset()
+    for _ in range(30):  # above, down, and the gripper closing on the cube
+        task.step(expert.act())
+    resumed = task.make_expert()
+    k = resumed.resume()
+    assert k >= 2, k  # a closed-tool phase at the grasp: the grasp is kept
+    for _ in range(40):
+        action = resumed.act()
+        assert action[6] < 0.5 * (task.tool_low[0] + task.tool_high[0])  # never opens
+        task.step(action)
+        if resumed.done:
+            break
+    assert task.is_success()
+    task.close()

@@ -509,6 +509,34 @@ class WaypointExpert(Expert):
         self._n = 0
         self._i = 0
 
+    def resume(self, tolerance: float = 0.03) -> int:
+        """Take over from the current state, mid-episode: plan the phases from the scene as it is now and continue at
+        the phase whose path the TCP is on (within ``tolerance`` m of the segment into that phase's goal, with the tool
+        open or closed as that phase wants it), so a held object is not let go and a reached pose not redone; from
+        the first phase when the TCP is on none of them. Returns the phase it continues at."""
+        self.reset()
+        pos, _ = self.task.tcp_pose()
+        tool = np.asarray(self.task._tool_cmd, dtype=float)
+        lo, hi = np.asarray(self.task.tool_low, float), np.asarray(self.task.tool_high, float)
+        closed_now = float(np.mean((tool - lo) / np.maximum(hi - lo, 1e-9))) < 0.5
+        goals = [phase() for phase in self._phases]
+        points = [self._start[0]] + [np.asarray(g[0], float) for g in goals]
+        best, best_d = 0, np.inf
+        for k, g in enumerate(goals):
+            g_tool = np.atleast_1d(np.asarray(g[2], float))
+            if (float(np.mean((g_tool - lo) / np.maximum(hi - lo, 1e-9))) < 0.5) != closed_now:
+                continue
+            a, b = points[k], points[k + 1]
+            ab = b - a
+            t = float(np.clip(np.dot(pos - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+            d = float(np.linalg.norm(a + t * ab - pos))
+            if d < best_d:
+                best, best_d = k, d
+        start = best if best_d <= tolerance else 0
+        self._phases = self.phases()  # fresh callables: the goals are computed again when each phase starts
+        self._k = start - 1
+        return start
+
     def act(self) -> np.ndarray:
         if self._i >= self._n:
             self._k += 1
