@@ -72,10 +72,25 @@ def test_keyboard_takeover_and_hand_back_restart_the_policy_history(lift_run):
             op.key("u")  # one nudge up while the operator drives
         seen.append((s, info["driver"], [h["agent_pos"].copy() for h in runner.policy.history]))
 
-    runner.on_step = on_step
+    from dp3_toolkit.policy.deploy_view import DeployView
+
+    view = DeployView(runner, robot, port=0, crop=runner.policy.meta.get("crop_box"))  # the browser view
+    shown = []
+
+    def step_and_view(info):
+        on_step(info)
+        view.update({**info, "rollout": 0})
+        shown.append(view.driver_md.content)
+
+    runner.on_step = step_and_view
     robot.reset(1000)
-    out = runner.run_episode(10, done=task.is_success, record=True, seed=1000)
+    try:
+        assert view.takeover_button is not None and "driving: policy" in view.driver_md.content
+        out = runner.run_episode(10, done=task.is_success, record=True, seed=1000)
+    finally:
+        view.close()
     assert switches == [(2, "human"), (6, "policy")]
+    assert "driving: human** (keyboard)" in shown[3] and "driving: the policy" in shown[7]
     # the takeover at step 2 restarted the 10-step budget: the rollout ran to step 11
     np.testing.assert_array_equal(out.frames["intervention"], [0, 0, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0])
     # bumpless start, then the nudge: the target rose by one keyboard step (1 cm)
@@ -189,25 +204,3 @@ def test_refusals(lift_run, lift_demos, corrections, tmp_path):
                        stdin=subprocess.DEVNULL)
     assert r.returncode == 1 and "without --realtime" in r.stderr and r.stderr.count("error:") == 1, r.stderr
 
-
-def test_the_browser_view_shows_who_drives_and_its_button_takes_over(lift_run):
-    from dp3_toolkit.policy.deploy_view import DeployView
-
-    holder = {}
-
-    def make(task, robot):
-        holder["op"] = KeyboardOperator(tool_open=robot.tool_high, tool_closed=robot.tool_low)
-        return holder["op"]
-
-    runner, task, robot, op, switches = _runner(lift_run[1], make)
-    view = DeployView(runner, robot, port=0, crop=runner.policy.meta.get("crop_box"))
-    try:
-        runner.on_step = lambda info: view.update({**info, "rollout": 0})
-        assert "driving: policy" in view.driver_md.content
-        assert view.takeover_button is not None
-        op.request_takeover()  # what the button's click handler calls
-        robot.reset(1000)
-        runner.run_episode(3, done=task.is_success, seed=1000)
-        assert switches == [(0, "human")] and "driving: human** (keyboard)" in view.driver_md.content
-    finally:
-        view.close()
