@@ -24,8 +24,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from dp3_toolkit.collect.errors import CalibrationError, WorkcellError
 from dp3_toolkit.collect.hardware.calibration import (
+    METHODS,
     MIN_POSES,
+    ROBOT_DEG,
+    ROBOT_MM,
     BoardView,
     Calibration,
     CharucoBoard,
@@ -34,7 +38,6 @@ from dp3_toolkit.collect.hardware.calibration import (
     pose_error,
     solve_hand_eye,
 )
-from dp3_toolkit.collect.errors import CalibrationError, WorkcellError
 
 VIEWS_FILE = "views.json"
 
@@ -42,6 +45,24 @@ VIEWS_FILE = "views.json"
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="dp3-calibrate", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
+
+    def solve_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--method", choices=METHODS, default="auto",
+                       help="hand–eye method: auto (default) keeps the one whose leave-one-out solutions predict the "
+                            "left-out views best; joint: the closed form refined together with each robot pose; "
+                            "or one of OpenCV's closed forms")
+        p.add_argument("--robot-mm", type=float, default=None,
+                       help=f"how far the robot's reported flange position may be off, mm (default {ROBOT_MM} for a "
+                            f"real arm, 0 for the simulated one; solve: what views.json says, else {ROBOT_MM}; 0 "
+                            f"with --robot-deg 0 trusts it exactly)")
+        p.add_argument("--robot-deg", type=float, default=None,
+                       help=f"how far its reported orientation may be off, degrees (default {ROBOT_DEG} for a real "
+                            f"arm, 0 for the simulated one)")
+        p.add_argument("--reach", type=float, default=1.0,
+                       help="distance from the camera to the workspace's far side, m (default 1.0)")
+        p.add_argument("--tolerance-mm", type=float, default=2.0,
+                       help="warn when the calibration's uncertainty places a point at --reach off by more than "
+                            "this (default 2 mm)")
 
     def board_args(p: argparse.ArgumentParser, default: CharucoBoard | None) -> None:
         """The board flags; with ``default=None`` they fall back to the board views.json names."""
@@ -71,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--height", type=int, default=480)
     s.add_argument("--out", required=True, help="calibration file to write (JSON)")
     s.add_argument("--save-views", metavar="DIR", help="also write the images and views.json (for `solve`)")
+    solve_args(s)
 
     c = sub.add_parser("capture", help="guided calibration: record views from a robot and a camera, then solve")
     c.add_argument("--robot", required=True, help="franka:HOST, xarm:IP, ur:IP, or sim (the simulated rig)")
@@ -80,12 +102,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="calibration file to write (JSON)")
     c.add_argument("--seed", type=int, default=0, help="sim: seed of the rig's pose sequence")
     board_args(c, CharucoBoard())
+    solve_args(c)
 
     v = sub.add_parser("solve", help="calibrate from a folder of captured views (views.json + images)")
     v.add_argument("views", help=f"folder holding {VIEWS_FILE} and the images it names")
     v.add_argument("--setup", choices=("eye-to-hand", "eye-in-hand"), required=True)
     v.add_argument("--out", required=True, help="calibration file to write (JSON)")
     board_args(v, None)
+    solve_args(v)
     return ap
 
 
@@ -166,12 +190,13 @@ def _sim(args: argparse.Namespace) -> int:
             (save / VIEWS_FILE).write_text(json.dumps({
                 "setup": setup, "board": rig.board.to_dict(),
                 "intrinsics": {"K": K.tolist(), "distortion": [0.0] * 5, "width": rig.width, "height": rig.height},
-                "views": saved}, indent=1) + "\n")
+                "robot_error": _robot_error(args, exact=True), "views": saved}, indent=1) + "\n")
         if not views:
             raise CalibrationError(_never_detected(args.poses))
-        result = solve_hand_eye(setup, poses, views, K)
-        cal = Calibration.from_result(result, K, None, rig.width, rig.height, rig.board,
-                                      {"source": "mujoco", "name": rig.camera_name, "robot": args.robot})
+        error = _robot_error(args, exact=True)  # the simulated arm is placed exactly where it reports
+        result = _solve_views(args, setup, poses, views, K, None, error)
+        cal = _calibration(args, result, K, None, rig.width, rig.height, rig.board,
+                           {"source": "mujoco", "name": rig.camera_name, "robot": args.robot}, error)
         truth = rig.ground_truth()
     finally:
         rig.close()
@@ -213,9 +238,15 @@ def _solve(args: argparse.Namespace) -> int:
             views.append(view)
     if not views:
         raise CalibrationError(_never_detected(len(items)))
-    result = solve_hand_eye(setup, poses, views, K, dist)
-    cal = Calibration.from_result(result, K, dist, int(intr["width"]), int(intr["height"]), board,
-                                  {"source": str(folder)})
+    stored = doc.get("robot_error")
+    try:
+        stored = None if stored is None else (float(stored["mm"]), float(stored["deg"]))
+    except (KeyError, TypeError, ValueError):
+        raise CalibrationError(f"{path}: 'robot_error' must be {{\"mm\": …, \"deg\": …}}, got {stored!r}") from None
+    error = _robot_error(args, exact=False, stored=stored)
+    result = _solve_views(args, setup, poses, views, K, dist, error)
+    cal = _calibration(args, result, K, dist, int(intr["width"]), int(intr["height"]), board,
+                       {"source": str(folder)}, error)
     _summary(cal, Path(args.out))
     return 0
 
@@ -243,6 +274,7 @@ def _capture(args: argparse.Namespace) -> int:
         except Exception:
             robot.close()
             raise
+    error = _robot_error(args, exact=rig is not None)
     folder = Path(args.views)
     folder.mkdir(parents=True, exist_ok=True)
     poses, views, saved = [], [], []
@@ -261,12 +293,12 @@ def _capture(args: argparse.Namespace) -> int:
                     print("no usable view yet", flush=True)
                     continue
                 try:
-                    result = solve_hand_eye(setup, poses, views, K, dist)
+                    result = _solve_views(args, setup, poses, views, K, dist, error)
                 except CalibrationError as exc:
                     print(f"not yet: {exc}", flush=True)
                     continue
                 info = camera.info if hasattr(camera, "info") else {}
-                cal = Calibration.from_result(result, K, dist, size[0], size[1], board, dict(info))
+                cal = _calibration(args, result, K, dist, size[0], size[1], board, dict(info), error)
                 _summary(cal, Path(args.out))
                 if rig is not None:
                     mm, deg = pose_error(cal.T, rig.ground_truth())
@@ -288,7 +320,7 @@ def _capture(args: argparse.Namespace) -> int:
             (folder / VIEWS_FILE).write_text(json.dumps({
                 "setup": setup, "board": board.to_dict(),
                 "intrinsics": {"K": K.tolist(), "distortion": dist.tolist(), "width": size[0], "height": size[1]},
-                "views": saved}, indent=1) + "\n")
+                "robot_error": error, "views": saved}, indent=1) + "\n")
             view = detect_board(board, frame.color, K, dist)
             _report(i, view, poses + ([T] if view is not None else []))
             if view is not None:
@@ -343,6 +375,29 @@ class _RigCamera:
         pass
 
 
+def _robot_error(args: argparse.Namespace, exact: bool, stored: tuple[float, float] | None = None
+                 ) -> dict[str, float]:
+    """How far the robot's reported pose may be off: the flags, else what the views say, else the default."""
+    mm, deg = stored or ((0.0, 0.0) if exact else (ROBOT_MM, ROBOT_DEG))
+    return {"mm": float(mm if args.robot_mm is None else args.robot_mm),
+            "deg": float(deg if args.robot_deg is None else args.robot_deg)}
+
+
+def _solve_views(args: argparse.Namespace, setup: str, poses: list[np.ndarray], views: list[BoardView],
+                 K: np.ndarray, dist: np.ndarray | None, error: dict[str, float]):
+    if args.reach <= 0 or args.tolerance_mm <= 0:
+        raise CalibrationError(f"--reach and --tolerance-mm must be positive, got {args.reach} and "
+                               f"{args.tolerance_mm}")
+    return solve_hand_eye(setup, poses, views, K, dist, method=args.method, robot_mm=error["mm"],
+                          robot_deg=error["deg"])
+
+
+def _calibration(args: argparse.Namespace, result, K: np.ndarray, dist: np.ndarray | None, width: int, height: int,
+                 board: CharucoBoard, camera: dict, error: dict[str, float]) -> Calibration:
+    return Calibration.from_result(result, K, dist, width, height, board, camera, reach_m=args.reach,
+                                   tolerance_mm=args.tolerance_mm, robot_mm=error["mm"], robot_deg=error["deg"])
+
+
 def _report(i: int, view: BoardView | None, poses: list[np.ndarray]) -> None:
     if view is None:
         print(f"pose {i}: board not found — keep the whole board in view, lit, not edge-on")
@@ -365,4 +420,13 @@ def _summary(cal: Calibration, out: Path) -> None:
         "camera on the flange (T_flange_camera)"
     print(f"{cal.n_poses} poses; board fit {r['reprojection_px']:.3f} px RMS; hand–eye residual "
           f"{r['hand_eye_px']:.3f} px, {r['hand_eye_mm']:.2f} mm, {r['hand_eye_deg']:.3f}° RMS")
+    held = ", ".join(f"{m} {px:.3f}" for m, px in sorted(cal.solve["held_out_px"].items(), key=lambda kv: kv[1]))
+    u = cal.uncertainty
+    print(f"method {cal.solve['method']}, the robot's pose taken as good to {cal.solve['robot_mm']:g} mm and "
+          f"{cal.solve['robot_deg']:g}° (left-out views predicted to, px RMS: {held})")
+    print(f"uncertainty (leave-one-out): {u['mm']:.2f} mm, {u['deg']:.3f}° — up to {u['workspace_mm']:.1f} mm at "
+          f"{u['reach_m']:g} m from the camera")
     print(f"wrote {out}: {what}, position {np.round(cal.T[:3, 3], 4).tolist()} m")
+    warning = cal.warning()
+    if warning:
+        print(f"dp3-calibrate: warning: {warning}", file=sys.stderr)

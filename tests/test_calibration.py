@@ -1,7 +1,8 @@
 """Camera-to-robot calibration: both set-ups recover the simulator's ground truth from rendered ChArUco views,
 degenerate motions and too few poses are refused with what to do, the printed board has the size it claims and
-is what the detector expects, `dp3-calibrate sim --save-views` → `solve` gives the same file, and bad files and
-boards give one clear error."""
+is what the detector expects, `dp3-calibrate sim --save-views` → `solve` gives the same file, bad files and
+boards give one clear error, and with a real arm's pose error (synthetic views) the solve is at least as accurate as
+OpenCV's closed forms, reports its uncertainty and warns when the workspace needs more."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dp3_toolkit.collect.errors import CalibrationError
 from dp3_toolkit.collect.hardware.calibration import (
     Calibration,
     CharucoBoard,
@@ -21,9 +23,8 @@ from dp3_toolkit.collect.hardware.calibration import (
     pose_error,
     solve_hand_eye,
 )
-from dp3_toolkit.collect.sim.calibration_rig import SimCalibrationRig
-from dp3_toolkit.collect.errors import CalibrationError
 from dp3_toolkit.collect.rotations import rotvec_to_matrix
+from dp3_toolkit.collect.sim.calibration_rig import SimCalibrationRig
 
 CALIBRATE = str(Path(sys.executable).parent / "dp3-calibrate")
 
@@ -212,3 +213,68 @@ def test_guided_capture_records_views_from_a_robot_and_a_camera(tmp_path):
     p = run("capture", "--robot", "xarm:127.0.0.1", "--camera", "realsense", "--views", tmp_path / "v3", "--out",
             tmp_path / "y.json")
     assert p.returncode == 1 and "cannot reach the xArm" in p.stderr
+
+
+@pytest.mark.parametrize("setup", ["eye_to_hand", "eye_in_hand"])
+def test_with_an_imperfect_robot_the_solve_beats_opencvs_closed_forms(setup):
+    """Robot poses off by 0.5 mm and 0.02° per view (a real arm): over three view sets, the chosen solution is at
+    least as accurate as the best of OpenCV's closed forms in rotation and in translation, and the refinement that
+    trusts the robot exactly (what this solve did before) is worse in rotation; `bench/calibration_accuracy.py` has
+    the same over ten sets."""
+    from dp3_toolkit.collect.hardware.calibration import CLOSED_FORMS
+    from dp3_toolkit.collect.sim.board_views import board_views
+
+    err: dict[str, list] = {m: [] for m in [*CLOSED_FORMS, "trusted", "auto"]}
+    unc = []
+    for seed in range(3):
+        vs = board_views(setup, 15, seed=seed)
+        res = solve_hand_eye(setup, vs.T_base_flange, vs.views, vs.K)
+        assert set(res.held_out) == {"joint", *CLOSED_FORMS}
+        assert res.method == min(res.held_out, key=res.held_out.get)  # chosen by the left-out views
+        err["auto"].append(pose_error(res.T, vs.T_true))
+        unc.append((res.uncertainty_mm, res.uncertainty_deg))
+        for m in CLOSED_FORMS:
+            one = solve_hand_eye(setup, vs.T_base_flange, vs.views, vs.K, method=m)
+            assert set(one.held_out) == {m} and one.method == m
+            err[m].append(pose_error(one.T, vs.T_true))
+        trusted = solve_hand_eye(setup, vs.T_base_flange, vs.views, vs.K, method="reprojection")
+        err["trusted"].append(pose_error(trusted.T, vs.T_true))
+    mean = {m: np.mean(e, axis=0) for m, e in err.items()}
+    assert mean["auto"][0] <= min(mean[m][0] for m in CLOSED_FORMS), mean
+    assert mean["auto"][1] <= min(mean[m][1] for m in CLOSED_FORMS), mean
+    assert mean["trusted"][1] > mean["auto"][1], mean
+    # the reported uncertainty (jackknife) is of the size of the actual error
+    ratio = np.mean(unc, axis=0) / mean["auto"]
+    assert np.all((ratio > 1 / 3) & (ratio < 3)), ratio
+
+
+def test_the_file_carries_method_and_uncertainty_and_warns_when_the_workspace_needs_more(tmp_path):
+    """`dp3-calibrate solve` on rendered views: the file names the method, each method's held-out residual and the
+    uncertainty; a robot far worse than stated (3 mm, 0.3°) gives a warning that says what to do."""
+    import cv2
+    from dp3_toolkit.collect.sim.board_views import ViewNoise, board_views
+
+    for name, noise in [("good", ViewNoise()), ("bad", ViewNoise(robot_mm=3.0, robot_deg=0.3))]:
+        vs = board_views("eye_to_hand", 12, seed=4, noise=noise, keep_images=True)
+        folder = tmp_path / name
+        folder.mkdir()
+        for i, image in enumerate(vs.images):
+            cv2.imwrite(str(folder / f"{i:03d}.png"), image)
+        (folder / "views.json").write_text(json.dumps({
+            "board": vs.board.to_dict(),
+            "intrinsics": {"K": vs.K.tolist(), "distortion": [0.0] * 5, "width": vs.width, "height": vs.height},
+            "views": [{"image": f"{i:03d}.png", "T_base_flange": T.tolist()} for i, T in enumerate(vs.T_base_flange)]}))
+        r = run("solve", folder, "--setup", "eye-to-hand", "--out", tmp_path / f"{name}.json", "--reach", "1.2")
+        assert r.returncode == 0, r.stderr
+        cal = Calibration.load(tmp_path / f"{name}.json")
+        assert cal.solve["method"] in cal.solve["held_out_px"] and len(cal.solve["held_out_px"]) == 6
+        assert cal.uncertainty["reach_m"] == 1.2 and cal.uncertainty["workspace_mm"] > cal.uncertainty["mm"] > 0
+        assert f"method {cal.solve['method']}" in r.stdout and "uncertainty (leave-one-out)" in r.stdout
+        mm, deg = pose_error(cal.T, vs.T_true)
+        if name == "good":
+            assert "warning" not in r.stderr and mm < 2.0 and deg < 0.15
+        else:
+            assert cal.warning() is not None and "warning: the calibration is uncertain by" in r.stderr
+            assert "add views" in r.stderr
+    r = run("solve", tmp_path / "good", "--setup", "eye-to-hand", "--out", tmp_path / "x.json", "--robot-mm", "0")
+    assert r.returncode == 1 and "both 0" in r.stderr and not (tmp_path / "x.json").exists()

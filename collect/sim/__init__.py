@@ -1,8 +1,9 @@
 """The simulated workcell: a MuJoCo scene with a Franka-class arm and a parallel gripper or an Allegro hand
 (`robots`), the tabletop tasks and their scripted experts (`tasks`), the rendered depth camera (`camera`), the arm's
 mink IK (`ik`), the OpenGL back-end choice (`gl`), the workcell drawn in viser (`scene3d`), the ChArUco calibration
-rig (`calibration_rig`), and the workcell behind the hardware interfaces — `SimRobot` (in this process) and
-`ProcessSimRobot` (its own real-time process) as a `RobotInterface`, `MujocoCameraSource` as a `CameraSource`.
+rig (`calibration_rig`) and synthetic board views with a real arm's pose error (`board_views`), and the workcell
+behind the hardware interfaces — `SimRobot` (in this process) and `ProcessSimRobot` (its own real-time process) as a
+`RobotInterface`, `MujocoCameraSource` as a `CameraSource`.
 
 It may import `dp3_toolkit.dataset`, `collect.errors`, `collect.rotations` and `collect.hardware` (the interfaces
 it implements, and a real camera a task can observe through); nothing here imports the recording front-ends at
