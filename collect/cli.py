@@ -40,7 +40,7 @@ from dp3_toolkit.collect.sim.tasks import default_task, list_tasks, make_task  #
 from dp3_toolkit.collect.sim.tasks.base import TaskConfig  # noqa: E402
 from dp3_toolkit.dataset.errors import DatasetError  # noqa: E402
 from dp3_toolkit.dataset.mcap_log import McapLogger  # noqa: E402
-from dp3_toolkit.dataset.store import DatasetWriter, open_dataset  # noqa: E402
+from dp3_toolkit.dataset.store import DatasetWriter, dataset_exists, is_url, open_dataset  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -177,7 +177,7 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--camera {args.camera} is one device: record with --workers 1")
     if args.calibration and not camera_source:
         raise ValueError("--calibration places a real camera; the simulated camera (--camera sim) needs none")
-    out = Path(args.out or f"data/{task_name}.zarr")
+    out = _out_path(args.out or f"data/{task_name}.zarr")
     config = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
                         num_points=args.num_points,
                         terminate_on_success=source == "scripted" and args.scripted_until == "success",
@@ -191,7 +191,7 @@ def _run(args: argparse.Namespace) -> int:
         meta["expert_noise"] = args.expert_noise
     if source == "scripted":
         meta["scripted_until"] = args.scripted_until
-    out.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(out)
     writer = DatasetWriter.open_or_create(out, meta)
     first_seed = args.seed
     if first_seed is None:
@@ -211,6 +211,16 @@ def _run(args: argparse.Namespace) -> int:
             log.close()
         if device is not None:
             device.device.close()
+
+
+def _out_path(out: str) -> str | Path:
+    """--out as given: a local path, or an object store's URL (s3://bucket/x.zarr) kept as a string."""
+    return out.rstrip("/") if is_url(out) else Path(out)
+
+
+def _make_parent(out: str | Path) -> None:
+    if not is_url(out):
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
 
 
 def _device(args, source: str):
@@ -303,9 +313,9 @@ def _run_interface(args: argparse.Namespace) -> int:
                          f"YMAX ZMAX (m, robot base frame)")
     if not args.max_speed > 0 or args.max_speed > 1.0:
         raise ValueError(f"--max-speed must be in (0, 1] m/s, got {args.max_speed}")
-    out = Path(args.out or f"data/{args.task or (default_task(arg or 'gripper') if sim else 'real')}.zarr")
+    out = _out_path(args.out or f"data/{args.task or (default_task(arg or 'gripper') if sim else 'real')}.zarr")
     home = None
-    if out.exists():  # appending: keep the dataset's rotation reference, or its rotation vectors would mix frames
+    if dataset_exists(out):  # appending: keep the dataset's rotation reference, or its rotation vectors would mix frames
         home = open_dataset(out).attrs.get("home_rotation")
     if sim:
         from dp3_toolkit.collect.sim.sim_process import ProcessSimRobot
@@ -345,7 +355,7 @@ def _run_interface(args: argparse.Namespace) -> int:
         driver = _hand_driver(args, task) if source == "hand" else None
         device = _device(args, source)
         meta = dataset_metadata(task)
-        out.parent.mkdir(parents=True, exist_ok=True)
+        _make_parent(out)
         writer = DatasetWriter.open_or_create(out, meta)
         first_seed = args.seed if args.seed is not None else (
             max([e.seed for e in open_dataset(out).episodes()], default=-1) + 1)

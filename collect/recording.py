@@ -62,11 +62,13 @@ def dataset_metadata(task: Task) -> dict[str, Any]:
     return meta
 
 
-def mcap_path_for(dataset: str | Path) -> Path:
-    """The session log beside a dataset: ``data/lift.zarr`` → ``data/lift.<date-time>.mcap``."""
-    p = Path(dataset)
-    stem = p.name[:-5] if p.name.endswith(".zarr") else p.name
-    return p.with_name(f"{stem}.{time.strftime('%Y%m%d-%H%M%S')}.mcap")
+def mcap_path_for(dataset: str | Path) -> str:
+    """The session log beside a dataset: ``data/lift.zarr`` → ``data/lift.<date-time>.mcap`` (an object store's
+    URL keeps its scheme: ``s3://lab/lift.zarr`` → ``s3://lab/lift.<date-time>.mcap``)."""
+    head, _, name = str(dataset).rstrip("/").rpartition("/")
+    stem = name[:-5] if name.endswith(".zarr") else name
+    log = f"{stem}.{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    return f"{head}/{log}" if head else log
 
 
 def log_step(log: McapLogger, task: Task, obs: dict[str, np.ndarray], action: np.ndarray, t: float) -> None:

@@ -129,7 +129,10 @@ def _run(args: argparse.Namespace, progress) -> int:
             _print_info(d)
         return 0
     if args.verb == "validate":
-        problems = tools.validate(args.dataset)
+        notes: list[str] = []
+        problems = tools.validate(args.dataset, notes=notes)
+        for note in notes:
+            print(f"note: {note}")
         if problems:
             for pr in problems:
                 print(f"problem: {pr}", file=sys.stderr)

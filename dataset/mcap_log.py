@@ -181,7 +181,12 @@ class McapLogger:
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> None:
         self.path = str(path)
-        self._file = open(self.path, "wb")  # noqa: SIM115  (closed in close())
+        if "://" in self.path:  # an object store: fsspec buffers and uploads the log when it is closed
+            import fsspec
+
+            self._file = fsspec.open(self.path, "wb").open()
+        else:
+            self._file = open(self.path, "wb")  # noqa: SIM115  (closed in close())
         self._writer = Writer(self._file, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="dp3-toolkit")
         self._channels: dict[str, int] = {}

@@ -82,8 +82,12 @@ def _chunks(frame_shape: tuple[int, ...], itemsize: int) -> tuple[int, ...]:
     return (t, *frame_shape)
 
 
-def _is_url(path: str) -> bool:
-    return "://" in path
+def is_url(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is an fsspec URL (``s3://bucket/x.zarr``, ``file://…``) rather than a local path."""
+    return "://" in str(path)
+
+
+_is_url = is_url
 
 
 def _storage_options(path: str, options: dict | None) -> dict | None:
@@ -126,6 +130,11 @@ def _open_group(path: str | os.PathLike, mode: str, storage_options: dict | None
         if type(exc).__name__ in ("GroupNotFoundError", "NodeNotFoundError", "ContainsArrayError"):
             raise NotADatasetError(f"{p}: not a zarr group; give the path of a DP3 .zarr dataset") from exc
         raise
+
+
+def dataset_exists(path: str | os.PathLike, storage_options: dict | None = None) -> bool:
+    """Whether a zarr group already lives at ``path`` (local folder or fsspec URL)."""
+    return _store_exists(str(path), storage_options)
 
 
 def _store_exists(path: str, storage_options: dict | None = None) -> bool:

@@ -67,17 +67,22 @@ def info(ds: Dataset) -> dict[str, Any]:
     }
 
 
-def validate(path: str | os.PathLike, storage_options: dict | None = None) -> list[str]:
-    """Problems found in a store (an empty list means it is valid). Reads every chunk once."""
+def validate(path: str | os.PathLike, storage_options: dict | None = None, notes: list[str] | None = None
+             ) -> list[str]:
+    """Problems found in a store (an empty list means it is valid). Reads every chunk once.
+
+    The trailing frames and rows of an interrupted append (a writer killed inside an episode) are not problems:
+    every reader ignores them and the next append overwrites them; they are added to ``notes`` when given."""
     p = str(path)
     try:
         ds = open_dataset(p, storage_options)
     except DatasetError as exc:
         return [str(exc)]
     problems: list[str] = []
+    notes = [] if notes is None else notes
     raw_ends = np.asarray(ds.meta["episode_ends"][:])
     if len(raw_ends) != ds.n_episodes:
-        problems.append(
+        notes.append(
             f"{p}: meta/episode_ends has {len(raw_ends) - ds.n_episodes} entries after the last valid one "
             f"(not increasing, or beyond the data); an interrupted append? they are ignored, and the next append "
             f"overwrites them"
@@ -89,7 +94,8 @@ def validate(path: str | os.PathLike, storage_options: dict | None = None) -> li
         if n < ds.n_frames:
             problems.append(f"{p}: data/{k} has {n} frames but episode_ends says {ds.n_frames}")
         elif n > ds.n_frames:
-            problems.append(f"{p}: data/{k} has {n - ds.n_frames} frames past the last committed episode (ignored)")
+            notes.append(f"{p}: data/{k} has {n - ds.n_frames} frames past the last committed episode (an "
+                         f"interrupted append; ignored, and the next append overwrites them)")
     for name in ("seed", "success", "source", "duration", "start_time"):
         if name in ds.meta and ds.meta[name].shape[0] < ds.n_episodes:
             problems.append(f"{p}: meta/{name} has {ds.meta[name].shape[0]} rows for {ds.n_episodes} episodes")

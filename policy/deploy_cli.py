@@ -99,7 +99,9 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
-    if args.record and Path(args.record).exists():
+    from dp3_toolkit.dataset.store import dataset_exists, is_url
+
+    if args.record and (dataset_exists(args.record) if is_url(args.record) else Path(args.record).exists()):
         raise DatasetError(f"{args.record} already exists; --record writes a new dataset, choose another path")
     if args.threads <= 0:
         raise ValueError(f"--threads must be positive, got {args.threads}")
