@@ -76,8 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scripted: execute the expert's actions with a smooth random TCP offset of M metres (std) "
                          "while recording its own actions (noise-injected demonstrations)")
     ap.add_argument("--no-mcap", action="store_true", help="do not write the raw MCAP session log")
-    ap.add_argument("--camera", default="sim",
-                    help="depth camera: sim (default, the task's simulated camera), realsense (the first connected "
+    ap.add_argument("--camera", action="append", metavar="CAMERA",
+                    help="depth camera, repeatable to fuse several into one cloud: sim or sim:front (default, the "
+                         "workcell's front camera), sim:side (the workcell's side camera; --camera sim --camera "
+                         "sim:side fuses both), realsense (the first connected "
                          "RealSense), realsense:SERIAL, realsense-file:PATH (a RealSense recording played back), or "
                          "mcap:PATH[,DEPTH_TOPIC,INFO_TOPIC] (a ROS 2 recording); a real camera needs --calibration")
     ap.add_argument("--calibration", metavar="FILE", help="dp3-calibrate file placing a real camera in the base frame")
@@ -141,6 +143,7 @@ def device_help() -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        _cameras(args)
         return _run(args)
     except (WorkcellError, DatasetError, ValueError) as exc:
         print(f"dp3-collect: error: {exc}", file=sys.stderr)
@@ -148,6 +151,27 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dp3-collect: interrupted; every saved episode is in the dataset", file=sys.stderr)
         return 130
+
+
+def _cameras(args: argparse.Namespace) -> None:
+    """--camera, repeated: ``args.sim_cameras`` (the workcell cameras to fuse) or one real ``args.camera``."""
+    specs = args.camera or ["sim"]
+    sim = [s for s in specs if s == "sim" or s.startswith("sim:")]
+    names = [("front" if s == "sim" else s.split(":", 1)[1]) for s in sim]
+    if sim and len(sim) != len(specs):
+        raise ValueError(f"--camera {' --camera '.join(specs)}: the simulated cameras cannot be fused with a real one "
+                         f"here; record the simulated workcell's cameras together, or one real camera")
+    if not sim and len(specs) > 1:
+        raise ValueError(f"--camera given {len(specs)} times with real cameras: fusing several real cameras is not "
+                         f"available yet; record with one (or fuse the workcell's: --camera sim --camera sim:side)")
+    from dp3_toolkit.collect.sim.tasks.base import CAMERAS
+
+    bad = [n for n in names if n not in CAMERAS]
+    if bad or len(set(names)) != len(names):
+        raise ValueError(f"--camera: the workcell's cameras are {', '.join('sim:' + c for c in CAMERAS)}, each once; "
+                         f"got {', '.join(specs)}")
+    args.sim_cameras = tuple(names) if sim else ("front",)
+    args.camera = "sim" if sim else specs[0]
 
 
 def _is_interface(spec: str) -> bool:
@@ -182,7 +206,8 @@ def _run(args: argparse.Namespace) -> int:
                         num_points=args.num_points,
                         terminate_on_success=source == "scripted" and args.scripted_until == "success",
                         camera_source=camera_source, calibration=args.calibration,
-                        camera_filters=tuple(f for f in args.camera_filters.split(",") if f))
+                        camera_filters=tuple(f for f in args.camera_filters.split(",") if f),
+                        cameras=args.sim_cameras)
     task = make_task(task_name, robot.name, config)
     driver = _hand_driver(args, task) if source == "hand" else None  # before the store: a bad source changes nothing
     device = _device(args, source)
@@ -302,6 +327,10 @@ def _run_interface(args: argparse.Namespace) -> int:
                          f"{arg or 'gripper'}, not --robot {args.robot}")
     if args.episodes is not None and args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    if args.sim_cameras != ("front",):
+        raise ValueError(f"--robot {args.robot}: through the robot interface the workcell streams its front camera "
+                         f"only; fuse the workcell's cameras in process (--robot gripper|allegro --camera sim "
+                         f"--camera sim:side)")
     if not sim and args.camera == "sim":
         raise ValueError(f"--robot {args.robot} is a real arm: it needs a real camera (--camera realsense[:SERIAL] "
                          f"--calibration calib.json)")

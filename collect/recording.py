@@ -40,11 +40,11 @@ class EpisodeBuffer:
             "joint_vel": obs["joint_vel"],
             "timestamp": np.float64(t - self.t0),
         }
-        for key in ("point_cloud", "depth"):
-            if key in obs:
-                row[key] = obs[key]
-        if "rgb" in obs:
-            row["img"] = obs["rgb"]
+        for key, value in obs.items():  # the cloud, and every camera's depth and colour
+            if key in ("point_cloud", "depth") or key.startswith("depth_"):
+                row[key] = value
+            elif key == "rgb" or key.startswith("rgb_"):
+                row["img" + key[3:]] = value
         row.update(extra or {})
         for k, v in row.items():
             self.frames.setdefault(k, []).append(np.asarray(v).copy())
@@ -57,7 +57,9 @@ def dataset_metadata(task: Task) -> dict[str, Any]:
     """The dataset attributes for recordings of ``task`` (what a trainer and the viewer read back)."""
     meta = task.metadata()
     meta["source_format"] = "dp3-toolkit"
-    meta["observation_keys"] = ["point_cloud", "depth", "state"] + (["img"] if task.config.camera.rgb else [])
+    extra = [c["depth_key"] for c in meta.get("cameras", [])[1:]]
+    meta["observation_keys"] = ["point_cloud", "depth", *extra, "state"] + (
+        ["img", *(("img" + k[5:]) for k in extra)] if task.config.camera.rgb else [])
     meta["state_key_is"] = "agent_pos"
     return meta
 

@@ -26,7 +26,7 @@ CHECKPOINT_FORMAT = "dp3-toolkit/checkpoint-2"
 READABLE_FORMATS = ("dp3-toolkit/checkpoint-1", CHECKPOINT_FORMAT)
 #: Dataset metadata copied into a checkpoint (what deployment and evaluation need from the dataset).
 DATASET_META_KEYS = ("task", "robot", "control_hz", "camera", "crop_box", "action_mode", "mujoco_version",
-                     "source_format", "home_rotation", "joint_names")
+                     "source_format", "home_rotation", "joint_names", "cameras")
 
 
 def resolve_device(device: str = "auto") -> torch.device:

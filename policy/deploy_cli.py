@@ -267,6 +267,11 @@ def _camera(args, robot, policy, sim: bool):
     from dp3_toolkit.collect.hardware.cameras import open_camera
     from dp3_toolkit.policy.errors import DeploymentError
 
+    fused = [c["name"] for c in policy.meta.get("cameras") or []]
+    if len(fused) > 1:
+        raise DeploymentError(f"the policy was trained on the fused clouds of cameras {', '.join(fused)}; dp3-deploy "
+                              f"streams one camera through the robot interface: evaluate it in the workcell with "
+                              f"dp3-eval, which renders and fuses the same cameras")
     if args.camera == "sim":
         if not sim:
             raise DeploymentError("--camera sim renders the simulated task; a real robot needs a real camera")

@@ -65,6 +65,7 @@ def eval_task_spec(meta: dict[str, Any], render_rgb: bool = False):
         num_points=proc.num_points, crop=proc.crop, use_rgb_cloud=proc.use_rgb, voxel_size=proc.voxel_size,
         outlier_neighbors=proc.outlier_neighbors, outlier_std=proc.outlier_std, fps=proc.fps,
         action_mode=meta.get("action_mode") or "absolute",
+        cameras=tuple(c["name"] for c in meta.get("cameras") or []) or ("front",),
     )
     return task_name, robot, cfg
 
@@ -79,6 +80,15 @@ def check_task(policy: Policy, task) -> None:
     have, want = task.pointcloud.config.to_record(), policy.meta.get(PROCESSING_KEY)
     if want and have != want:
         raise DeploymentError(f"{where} processes clouds as {have}; the training data was processed as {want}")
+    want_cams = [c["name"] for c in policy.meta.get("cameras") or []] or None
+    have_cams = [c.camera_name for c in getattr(task, "cameras", [])]
+    if want_cams and have_cams != want_cams:
+        raise DeploymentError(f"{where} fuses the clouds of camera(s) {', '.join(have_cams) or 'none'}; the training "
+                              f"data fused {', '.join(want_cams)} (the policy must see what it was trained on)")
+    for c, spec in zip(getattr(task, "cameras", []), policy.meta.get("cameras") or []):
+        if not np.allclose(c.extrinsics(task.data), np.asarray(spec["extrinsics"]), atol=1e-6):
+            raise DeploymentError(f"{where}'s camera {c.camera_name!r} is placed differently from the training "
+                                  f"data's")
     cam = policy.meta.get("camera") or {}
     if task.camera is not None and "intrinsics" in cam:
         k = np.asarray(cam["intrinsics"])

@@ -39,7 +39,7 @@ from dp3_toolkit.collect.sim.scene3d import (
     matrix_to_wxyz,
 )
 from dp3_toolkit.dataset import interventions
-from dp3_toolkit.dataset.pointcloud import CropBox, backproject, processing_from_attrs
+from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudProcessor, backproject, processing_from_attrs
 from dp3_toolkit.dataset.store import Dataset
 from dp3_toolkit.dataset.tools import moving_camera_pose
 
@@ -121,6 +121,13 @@ class DatasetViewer:
         if "intrinsics" in cam and ("extrinsics" in cam or self.flange_camera is not None):
             self.frustum = add_camera_frustum(server, cam["intrinsics"], cam.get("extrinsics", np.eye(4)),
                                               cam["width"], cam["height"])
+        # A fused recording: every further camera's frustum, and its points alone on request (from its own depth,
+        # processed as the dataset's clouds were)
+        self.cameras = [c for c in self.attrs.get("cameras") or [] if c.get("depth_key") in dataset.keys]
+        self.extra_frusta = [add_camera_frustum(server, c["intrinsics"], c["extrinsics"], c["width"], c["height"],
+                                                name=f"/camera_{c['name']}") for c in self.cameras[1:]]
+        proc = processing_from_attrs(self.attrs)
+        self._camera_processor = PointCloudProcessor(proc) if proc is not None else None
         z = (crop[0][2], crop[1][2]) if crop else None
         self.cloud = CloudView(server, "/cloud", point_size=0.006, z_range=z)
         # Editing the crop needs the depth and the camera to back-project it: the uncropped cloud is drawn in grey.
@@ -199,6 +206,11 @@ class DatasetViewer:
             self.color = gui.add_dropdown("Colour", ("height", "rgb") if has_rgb else ("height",),
                                           initial_value="height")
             self.color.on_update(lambda _e: self._set_color())
+            self.points_dd = None
+            if len(self.cameras) > 1 and self._camera_processor is not None:
+                self.points_dd = gui.add_dropdown("Points", ("fused", *(c["name"] for c in self.cameras)),
+                                                  initial_value="fused")
+                self.points_dd.on_update(lambda _e: self.show_frame(self.frame_index))
             self.show_robot = gui.add_checkbox("Robot", initial_value=True, disabled=self.robot_view is None)
             self.show_robot.on_update(lambda _e: self._set_visibility())
             self.show_crop = gui.add_checkbox("Crop box", initial_value=True, disabled=self.crop_box is None)
@@ -280,6 +292,14 @@ class DatasetViewer:
         if self.flange_camera is None:
             return np.asarray(self.attrs["camera"]["extrinsics"], float)
         return moving_camera_pose(self.frames["state"][t], self.attrs["home_rotation"], self.flange_camera)
+
+    def camera_cloud(self, name: str, t: int) -> np.ndarray:
+        """One camera's points alone at frame ``t``: its stored depth back-projected from its pose and processed
+        with the dataset's settings (what that camera would have given without the others)."""
+        c = next(c for c in self.cameras if c["name"] == name)
+        pts, valid = backproject(self.frames[c["depth_key"]][t], np.asarray(c["intrinsics"]),
+                                 np.asarray(c["extrinsics"], float))
+        return self._camera_processor(pts[valid])
 
     def _raw_points(self, t: int) -> np.ndarray:
         cam = self.attrs["camera"]
@@ -366,7 +386,9 @@ class DatasetViewer:
                 self.frame_slider.value = t
             f = {k: v[t] for k, v in self.frames.items()}
             with self.server.atomic():
-                if "point_cloud" in f:
+                if self.points_dd is not None and self.points_dd.value != "fused":
+                    self.cloud.update(self.camera_cloud(self.points_dd.value, t))
+                elif "point_cloud" in f:
                     self.cloud.update(f["point_cloud"])
                 if self.raw_cloud is not None and self.show_raw.value:
                     self._show_raw()

@@ -5,7 +5,8 @@ A `CameraFrame` holds metric z-depth (0 = no return), the OpenCV intrinsics of t
 in (the colour stream's once depth is aligned to colour), optional RGB on the same pixel grid, a timestamp in
 seconds and, when known, the camera-to-base extrinsics (OpenCV axes). Every source's clouds go through
 `dataset.pointcloud` (crop, voxel, outliers, FPS) exactly like the simulator's, so a dataset's
-``point_cloud_processing`` record means the same thing whatever recorded it. The sources are `realsense`,
+``point_cloud_processing`` record means the same thing whatever recorded it; `fused_cloud` does the same for several
+cameras' frames at once (each placed by its own pose, processed together once). The sources are `realsense`,
 `mcap_camera` and, in the workcell, `sim.sim_camera`; `cameras.open_camera` picks one from a ``--camera`` value.
 """
 
@@ -114,13 +115,34 @@ def frame_cloud(frame: CameraFrame, processor: PointCloudProcessor, extrinsics: 
     processor's crop, filters and FPS. With a crop box, pixels that cannot land in it are dropped first (a
     float32 test against the box, 1 mm wide of it, on rays rotated once per camera pose), so only the survivors
     are back-projected exactly — the same cloud, without transforming every pixel of a 640×480 frame."""
-    T = extrinsics if extrinsics is not None else frame.extrinsics
+    return fused_cloud([frame], processor, [extrinsics])
+
+
+def fused_cloud(frames: list[CameraFrame], processor: PointCloudProcessor,
+                extrinsics: list[np.ndarray | None] | None = None) -> np.ndarray:
+    """One processed cloud from several cameras' frames: each frame's points placed in the base frame by its own
+    extrinsics (else the frame's own) and cut to the crop box as in `frame_cloud`, then all of them together
+    through the processor once (crop, voxel grid, outlier filter, FPS) — the cloud a single camera seeing all of
+    it would give, so a dataset's ``point_cloud`` means the same thing with one camera or three."""
+    extrinsics = list(extrinsics) if extrinsics is not None else [None] * len(frames)
+    if not frames or len(extrinsics) != len(frames):
+        raise CameraSourceError(f"{len(frames)} frame(s) but {len(extrinsics)} camera pose(s): one pose per frame")
+    parts = [_cropped_points(f, processor, T if T is not None else f.extrinsics) for f, T in zip(frames, extrinsics)]
+    if len(parts) == 1:
+        return processor(*parts[0])
+    points = np.concatenate([p for p, _ in parts])
+    colors = None if any(c is None for _, c in parts) else np.concatenate([c for _, c in parts])
+    return processor(points, colors)
+
+
+def _cropped_points(frame: CameraFrame, processor: PointCloudProcessor, T: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
     if T is None:
         raise CameraSourceError("this frame has no camera-to-base transform: pass a calibration (dp3-calibrate) or "
                                 "extrinsics")
     crop = processor.config.crop
     if crop is None:
-        return processor(*frame_points(frame, T, processor.config.use_rgb))
+        return frame_points(frame, T, processor.config.use_rgb)
     h, w = frame.depth.shape
     ray = frame.rays if frame.rays is not None else _pinhole_rays(np.asarray(frame.intrinsics, float), w, h)
     A = _world_rays(ray, np.asarray(T, float))
@@ -135,7 +157,7 @@ def frame_cloud(frame: CameraFrame, processor: PointCloudProcessor, extrinsics: 
     cam = ray.reshape(-1, 3)[idx] * z[idx, None].astype(np.float64)
     points = rigid_transform(cam, np.asarray(T, np.float64)).astype(np.float32)
     colors = None if frame.color is None or not processor.config.use_rgb else frame.color.reshape(-1, 3)[idx]
-    return processor(points, colors)
+    return points, colors
 
 
 @functools.lru_cache(maxsize=4)

@@ -53,6 +53,10 @@ class TaskConfig:
     camera_source: str | None = None
     calibration: str | None = None
     camera_filters: tuple[str, ...] = ()
+    #: The workcell cameras whose clouds are fused into ``point_cloud`` (`CAMERAS`): ``("front",)``, or
+    #: ``("front", "side")`` where the tool hides the object from the front. The first one's depth is ``depth``,
+    #: the others' ``depth_<name>``.
+    cameras: tuple[str, ...] = ("front",)
 
     def __post_init__(self) -> None:
         if not (self.control_hz > 0) or self.control_hz > 1.0 / self.physics_dt:
@@ -69,6 +73,20 @@ class TaskConfig:
                                 f"so that its clouds are in the robot base frame: pass --calibration calib.json")
         if self.use_rgb_cloud and not self.camera.rgb:
             object.__setattr__(self, "camera", replace(self.camera, rgb=True))
+        cams = tuple(self.cameras)
+        object.__setattr__(self, "cameras", cams)
+        unknown = [c for c in cams if c not in CAMERAS]
+        if not cams or unknown or len(set(cams)) != len(cams):
+            raise WorkcellError(f"cameras must be distinct names of the workcell's cameras ({', '.join(CAMERAS)}), "
+                                f"got {', '.join(cams) or 'none'}")
+        if self.camera_source and len(cams) > 1:
+            raise WorkcellError(f"a real camera ({self.camera_source!r}) replaces the simulated one; it cannot be fused "
+                                f"with the simulated cameras {', '.join(cams[1:])}")
+
+
+#: The workcell's cameras: ``front`` faces the robot across the table; ``side`` looks from the robot's left, where
+#: the front camera sees the back of the tool.
+CAMERAS: tuple[str, ...] = ("front", "side")
 
 
 class Task(ABC):
@@ -82,6 +100,8 @@ class Task(ABC):
     camera_pos: ClassVar[tuple[float, float, float]] = (1.0, 0.0, 0.48)
     camera_target: ClassVar[tuple[float, float, float]] = (0.5, 0.0, 0.1)
     camera_fovy: ClassVar[float] = 58.0
+    side_camera_pos: ClassVar[tuple[float, float, float]] = (0.45, 0.5, 0.75)
+    side_camera_target: ClassVar[tuple[float, float, float]] = (0.52, -0.05, 0.05)
     randomization: ClassVar[dict[str, Any]] = {}
 
     def __init__(self, robot: str | Robot = "gripper", config: TaskConfig | None = None) -> None:
@@ -112,11 +132,13 @@ class Task(ABC):
         self.tool_low, self.tool_high = self.model.actuator_ctrlrange[self._tool_act].T.copy()
         self.ik = ArmIK(self.robot)
         _, self.home_rotation = self.ik.forward(np.asarray(r.arm_home))
-        self.camera: DepthCamera | None = None
+        self.camera: DepthCamera | None = None  # the first of `cameras`: what one-camera callers draw and check
+        self.cameras: list[DepthCamera] = []
         self.external: CameraSource | None = None  # a real camera, when the config names one
         self.calibration: Calibration | None = None
         if self.config.render and not self.config.camera_source:
-            self.camera = DepthCamera(self.model, "front", self.config.camera)
+            self.cameras = [DepthCamera(self.model, name, self.config.camera) for name in self.config.cameras]
+            self.camera = self.cameras[0]
         self.pointcloud = PointCloudProcessor(
             PointCloudConfig(
                 num_points=self.config.num_points,
@@ -160,6 +182,9 @@ class Task(ABC):
     def _scene_xml(self, objects: bool = True) -> str:
         xy = " ".join(f"{v:.6f}" for v in look_at_xyaxes(np.array(self.camera_pos), np.array(self.camera_target)))
         pos = " ".join(map(str, self.camera_pos))
+        side_xy = " ".join(f"{v:.6f}" for v in look_at_xyaxes(np.array(self.side_camera_pos),
+                                                              np.array(self.side_camera_target)))
+        side = " ".join(map(str, self.side_camera_pos))
         return f"""<mujoco model="dp3_{self.name}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{self.config.physics_dt}" integrator="implicitfast" cone="elliptic" impratio="10"/>
@@ -185,6 +210,7 @@ class Task(ABC):
     <geom name="table" type="box" size="0.62 0.75 0.02" pos="0.42 0 -0.02" material="table"
           contype="1" conaffinity="3" friction="0.8 0.005 0.0001"/>
     <camera name="front" pos="{pos}" xyaxes="{xy}" fovy="{self.camera_fovy}"/>
+    <camera name="side" pos="{side}" xyaxes="{side_xy}" fovy="{self.camera_fovy}"/>
     {self.objects_xml() if objects else ""}
   </worldbody>
 </mujoco>"""
@@ -375,16 +401,22 @@ class Task(ABC):
         }
         if self.external is not None:
             self._observe_external(obs)
-        elif self.camera is not None:
-            depth = self.camera.render_depth(self.data)
-            points, valid = self.camera.backproject(depth, self.camera.extrinsics(self.data))
-            colors = None
-            if self.config.camera.rgb:
-                rgb = self.camera.render_rgb(self.data)
-                obs["rgb"] = rgb
-                colors = rgb.reshape(-1, 3)
-            obs["depth"] = depth
-            obs["point_cloud"] = self.pointcloud(points[valid], None if colors is None else colors[valid])
+        elif self.cameras:
+            points, colors = [], []
+            for i, cam in enumerate(self.cameras):
+                suffix = "" if i == 0 else f"_{cam.camera_name}"
+                depth = cam.render_depth(self.data)
+                p, valid = cam.backproject(depth, cam.extrinsics(self.data))
+                points.append(p[valid])
+                if self.config.camera.rgb:
+                    rgb = cam.render_rgb(self.data)
+                    obs["rgb" + suffix] = rgb
+                    colors.append(rgb.reshape(-1, 3)[valid])
+                obs["depth" + suffix] = depth
+            # every camera's points in the base frame, cropped, voxelized and sampled together once
+            obs["point_cloud"] = self.pointcloud(np.concatenate(points) if len(points) > 1 else points[0],
+                                                 (np.concatenate(colors) if len(colors) > 1 else colors[0])
+                                                 if colors else None)
         return obs
 
     def _info(self, success: bool | None = None) -> dict[str, Any]:
@@ -393,13 +425,21 @@ class Task(ABC):
     # ---- metadata for datasets ----------------------------------------------------------------------------------
     def metadata(self) -> dict[str, Any]:
         """What a dataset needs to interpret and regenerate this task's observations."""
-        cam: dict[str, Any] = {"name": "front", "width": self.config.camera.width, "height": self.config.camera.height}
+        cam: dict[str, Any] = {"name": self.config.cameras[0], "width": self.config.camera.width,
+                               "height": self.config.camera.height}
         if self.camera is not None:
             cam["intrinsics"] = self.camera.intrinsics.tolist()
             cam["extrinsics"] = self.camera.extrinsics(self.data).tolist()
         if self.external is not None:
             cam = camera_metadata(self.external, self.config.camera_source, self.calibration, self.config.calibration)
         joint_names = [*self.robot.roles.arm_joints, *self.robot.roles.tool_joints]
+        extra: dict[str, Any] = {}
+        if len(self.cameras) > 1:  # every camera, in fusion order: the first is ``camera`` (its depth is ``depth``)
+            extra["cameras"] = [
+                {"name": c.camera_name, "width": self.config.camera.width, "height": self.config.camera.height,
+                 "intrinsics": c.intrinsics.tolist(), "extrinsics": c.extrinsics(self.data).tolist(),
+                 "depth_key": "depth" if i == 0 else f"depth_{c.camera_name}"}
+                for i, c in enumerate(self.cameras)]
         return {
             "task": self.name,
             "robot": self.robot.name,
@@ -416,12 +456,14 @@ class Task(ABC):
             "home_rotation": self.home_rotation.tolist(),
             "randomization": self.randomization,
             "mujoco_version": mujoco.__version__,
+            **extra,
         }
 
     def close(self) -> None:
-        if self.camera is not None:
-            self.camera.close()
-            self.camera = None
+        for cam in self.cameras:
+            cam.close()
+        self.cameras = []
+        self.camera = None
         if self.external is not None:
             self.external.close()
             self.external = None

@@ -1,0 +1,160 @@
+"""Several depth cameras, one cloud: the workcell's front and side cameras fused into ``point_cloud`` (each camera's
+points in the base frame, processed together once), recorded with every camera's depth and pose, trained on and
+evaluated with the same cameras (a task with other cameras is refused); `CameraRig` matches frames by timestamp,
+catches a lagging camera up and refuses frames that stay too far apart."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dp3_toolkit.collect.errors import CameraSourceError, WorkcellError
+from dp3_toolkit.collect.hardware.camera_rig import CameraRig
+from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource, fused_cloud
+from dp3_toolkit.collect.sim.tasks import make_task
+from dp3_toolkit.collect.sim.tasks.base import TaskConfig
+
+BIN = Path(sys.executable).parent
+
+
+def test_the_workcell_cameras_fuse_into_one_processed_cloud():
+    task = make_task("drill", "allegro", TaskConfig(cameras=("front", "side"), num_points=512))
+    try:
+        obs, _ = task.reset(seed=3)
+        assert obs["depth"].shape == obs["depth_side"].shape == (84, 84)
+        assert obs["point_cloud"].shape == (512, 3)
+        # the same cloud from the cameras' own frames through the fusion every real camera goes through
+        frames = [CameraFrame(obs[k], c.intrinsics, 0.0, extrinsics=c.extrinsics(task.data))
+                  for k, c in zip(("depth", "depth_side"), task.cameras)]
+        np.testing.assert_array_equal(fused_cloud(frames, task.pointcloud), obs["point_cloud"])
+        # the side camera sees what the front one does not: fused, more of the cloud is on the objects' left sides
+        front = fused_cloud(frames[:1], task.pointcloud)
+        assert not np.array_equal(front, obs["point_cloud"])
+        meta = task.metadata()
+        assert [c["name"] for c in meta["cameras"]] == ["front", "side"]
+        assert meta["cameras"][1]["depth_key"] == "depth_side" and meta["camera"]["name"] == "front"
+        assert not np.allclose(meta["cameras"][0]["extrinsics"], meta["cameras"][1]["extrinsics"])
+    finally:
+        task.close()
+    with pytest.raises(WorkcellError, match="distinct names of the workcell's cameras"):
+        TaskConfig(cameras=("front", "top"))
+    with pytest.raises(WorkcellError, match="distinct names"):
+        TaskConfig(cameras=("front", "front"))
+
+
+def test_two_cameras_recorded_trained_and_evaluated_together(tmp_path):
+    from dp3_toolkit.dataset.store import open_dataset
+    from dp3_toolkit.dataset.tools import validate
+    from dp3_toolkit.policy.cli import train_main
+    from dp3_toolkit.policy.deploy import Policy
+    from dp3_toolkit.policy.errors import DeploymentError
+    from dp3_toolkit.policy.evaluate import check_task, make_eval_task
+
+    out = tmp_path / "two.zarr"
+    r = subprocess.run([str(BIN / "dp3-collect"), "--robot", "allegro", "--task", "drill", "--source", "scripted",
+                        "--episodes", "1", "--num-points", "256", "--camera", "sim", "--camera", "sim:side", "--out",
+                        str(out), "--no-mcap"], capture_output=True, text=True, timeout=300, check=False)
+    assert r.returncode == 0, r.stderr
+    ds = open_dataset(out)
+    assert {"depth", "depth_side", "point_cloud"} <= set(ds.keys) and validate(out) == []
+    assert ds.data["depth_side"].shape == ds.data["depth"].shape
+    assert [c["name"] for c in ds.attrs["cameras"]] == ["front", "side"]
+    assert "depth_side" in ds.attrs["observation_keys"]
+
+    # the viewer: both cameras' frusta, and each camera's points alone beside the fused cloud
+    import socket
+
+    from dp3_toolkit.viewer.cli import serve
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server, viewer, _url = serve(str(out), port=port)
+    try:
+        assert {"/camera", "/camera_side"} <= set(server.scene._handle_from_node_name)
+        assert tuple(viewer.points_dd.options) == ("fused", "front", "side")
+        viewer.show_frame(5)
+        fused = viewer.cloud.handle.points.copy()
+        np.testing.assert_allclose(fused, ds.episode(0)["point_cloud"][5][: len(fused)])
+        viewer.points_dd.value = "side"
+        viewer.show_frame(5)
+        side = viewer.cloud.handle.points.copy()
+        assert not np.array_equal(side, fused)
+        np.testing.assert_allclose(side, viewer.camera_cloud("side", 5)[: len(side)])
+    finally:
+        viewer.stop()
+        server.stop()
+
+    run = tmp_path / "run"
+    assert train_main([str(out), "--out", str(run), "--steps", "2", "--batch-size", "8", "--eval-episodes", "0"]) == 0
+    policy = Policy.load(run / "latest.pt", device="cpu")
+    task = make_eval_task(policy.meta)
+    try:
+        assert [c.camera_name for c in task.cameras] == ["front", "side"]
+        check_task(policy, task)
+        obs, _ = task.reset(seed=1000)
+        assert policy.step(obs).shape == (len(task.action_names),)  # the fused cloud is what the policy takes
+    finally:
+        task.close()
+    one = make_task("drill", "allegro", TaskConfig(num_points=256, crop=task.crop))
+    try:
+        with pytest.raises(DeploymentError, match="fuses the clouds of camera.s. front; the training data fused "
+                                                  "front, side"):
+            check_task(policy, one)
+    finally:
+        one.close()
+
+
+@pytest.mark.parametrize("cameras, message", [
+    (["sim", "realsense"], "cannot be fused with a real one"),
+    (["realsense:1", "realsense:2"], "not available yet"),
+    (["sim", "sim:top"], "the workcell's cameras are sim:front, sim:side"),
+])
+def test_camera_combinations_that_cannot_be_recorded_are_one_error(tmp_path, cameras, message):
+    out = tmp_path / "x.zarr"
+    args = [a for c in cameras for a in ("--camera", c)]
+    r = subprocess.run([str(BIN / "dp3-collect"), "--robot", "gripper", "--source", "scripted", "--episodes", "1",
+                        *args, "--out", str(out)], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 1 and message in r.stderr and not out.exists(), r.stderr
+    assert len([ln for ln in r.stderr.splitlines() if ln.startswith("dp3-collect: error:")]) == 1
+
+
+class _Replay(CameraSource):
+    """Frames at given timestamps (rendered depth), as a recording plays them back."""
+
+    def __init__(self, depth: np.ndarray, K: np.ndarray, times: list[float]) -> None:
+        self.info = {"kind": "replay"}
+        self.frames = [CameraFrame(depth, K, t, index=i) for i, t in enumerate(times)]
+
+    def _read(self):
+        return self.frames.pop(0) if self.frames else None
+
+
+def test_the_rig_matches_frames_by_timestamp_and_refuses_cameras_that_drift_apart():
+    task = make_task("lift", "gripper", TaskConfig(cameras=("front", "side")))
+    try:
+        obs, _ = task.reset(seed=0)
+        K = task.camera.intrinsics
+    finally:
+        task.close()
+    d = obs["depth"]
+    # in step: every read pairs the frames taken together
+    rig = CameraRig([_Replay(d, K, [0.0, 0.1, 0.2]), _Replay(d, K, [0.01, 0.11, 0.21])], ["a", "b"])
+    got = [rig.read() for _ in range(3)]
+    assert [g.skew for g in got] == pytest.approx([0.01] * 3)
+    assert rig.read() is None  # the recordings ended
+    # b started 0.2 s late: a is read forward until its frame is within 50 ms of b's
+    rig = CameraRig([_Replay(d, K, [0.0, 0.1, 0.2, 0.3]), _Replay(d, K, [0.21, 0.31])], ["a", "b"])
+    first = rig.read()
+    assert [f.timestamp for f in first.frames] == [0.2, 0.21] and first.skew == pytest.approx(0.01)
+    assert [f.timestamp for f in rig.read().frames] == [0.3, 0.31]
+    # b runs at a fifth of a's rate, 0.1 s behind: never within the limit, and the error says by how much
+    rig = CameraRig([_Replay(d, K, [0.1 * i for i in range(100)]), _Replay(d, K, [0.5 * i + 0.05 for i in range(4)])],
+                    ["front", "wrist"], max_skew=0.02, max_catch_up=5)
+    with pytest.raises(CameraSourceError, match=r"stay \d+ ms apart after 5 reads .*front .*wrist .*limit is 20 ms"):
+        rig.read()
+    with pytest.raises(CameraSourceError, match="one name per camera"):
+        CameraRig([_Replay(d, K, [0.0])], ["a", "b"])
