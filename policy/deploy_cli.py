@@ -269,9 +269,14 @@ def _camera(args, robot, policy, sim: bool):
 
     fused = [c["name"] for c in policy.meta.get("cameras") or []]
     if len(fused) > 1:
-        raise DeploymentError(f"the policy was trained on the fused clouds of cameras {', '.join(fused)}; dp3-deploy "
-                              f"streams one camera through the robot interface: evaluate it in the workcell with "
-                              f"dp3-eval, which renders and fuses the same cameras")
+        from dp3_toolkit.collect.hardware.camera_rig import CameraRig
+        from dp3_toolkit.collect.sim import SimRobot
+
+        if not isinstance(robot, SimRobot) or args.camera != "sim":
+            raise DeploymentError(f"the policy was trained on the fused clouds of cameras {', '.join(fused)}: deploy "
+                                  f"it on the in-process workcell (--robot sim without --realtime), which renders "
+                                  f"and fuses the same cameras; several real cameras are not available yet")
+        return CameraRig([robot.camera(n) for n in fused], fused), None
     if args.camera == "sim":
         if not sim:
             raise DeploymentError("--camera sim renders the simulated task; a real robot needs a real camera")

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from dp3_toolkit.collect.hardware.camera_rig import CameraRig, RigFrame
 from dp3_toolkit.collect.hardware.camera_source import CameraSource, frame_points
 from dp3_toolkit.collect.errors import CameraSourceError
 from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotIOError, RobotState
@@ -78,7 +79,7 @@ class RolloutInterrupted(DeploymentError):
 class RobotRunner:
     """``extrinsics(state, frame)`` gives the camera-to-base transform of a frame (None: the frame's own)."""
 
-    def __init__(self, policy: Policy, robot: RobotInterface, camera: CameraSource,
+    def __init__(self, policy: Policy, robot: RobotInterface, camera: CameraSource | CameraRig,
                  home_rotation: np.ndarray, extrinsics: Callable[[RobotState, object], np.ndarray] | None = None,
                  tick: Callable[[], None] | None = None, operator: Any = None) -> None:
         self.policy, self.robot, self.camera = policy, robot, camera
@@ -156,10 +157,12 @@ class RobotRunner:
             if step:
                 timing.periods.append(t0 - last)
             last = t0
-            frame = self.camera.read()
+            rig = self.camera.read()
             state = self.robot.state()
-            if frame is None:
+            if rig is None:
                 raise DeploymentError("the camera stopped delivering frames")
+            shots = rig.frames if isinstance(rig, RigFrame) else [rig]
+            frame = shots[0]
             t1 = time.perf_counter()
             if self.operator is not None and len(self.operator.requests(state, step)) % 2:
                 self._switch(step, state)
@@ -167,8 +170,12 @@ class RobotRunner:
                 if self.driver == "human":
                     limit = step + max_steps
             human = self.driver == "human"
-            T = self.extrinsics(state, frame) if self.extrinsics is not None else frame.extrinsics
-            points, colors = frame_points(frame, T, p.processing is not None and p.processing.use_rgb)
+            use_rgb = p.processing is not None and p.processing.use_rgb
+            parts = [frame_points(f, self.extrinsics(state, f) if self.extrinsics is not None else f.extrinsics,
+                                  use_rgb) for f in shots]
+            points = parts[0][0] if len(parts) == 1 else np.concatenate([q for q, _ in parts])
+            colors = parts[0][1] if len(parts) == 1 else (
+                None if any(c is None for _, c in parts) else np.concatenate([c for _, c in parts]))
             obs = {"points": points, "colors": colors, "agent_pos": self.agent_pos(state)}
             p.observe(obs)
             t2 = time.perf_counter()
@@ -205,6 +212,10 @@ class RobotRunner:
                        "plan": (p.last_plan if p.last_plan is not None and not human else
                                 np.zeros((p.config.horizon, len(action)))).astype(np.float32),
                        "plan_index": np.int32(plan_index)}
+                if isinstance(rig, RigFrame):  # every fused camera's depth, as the training data had it, and the skew
+                    for name, f in zip(self.camera.names[1:], shots[1:]):
+                        row[f"depth_{name}"] = f.depth
+                    row["camera_skew"] = np.float32(rig.skew)
                 if self.operator is not None:
                     row["intervention"] = np.uint8(human)
                 for k, v in row.items():

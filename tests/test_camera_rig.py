@@ -99,6 +99,16 @@ def test_two_cameras_recorded_trained_and_evaluated_together(tmp_path):
         assert policy.step(obs).shape == (len(task.action_names),)  # the fused cloud is what the policy takes
     finally:
         task.close()
+    # deployed on the in-process workcell: the same two cameras, matched by the rig, recorded with both depths
+    from dp3_toolkit.policy.deploy_cli import main as deploy_main
+
+    rec = tmp_path / "rollouts.zarr"
+    assert deploy_main([str(run / "latest.pt"), "--robot", "sim", "--episodes", "1", "--max-steps", "3", "--record",
+                        str(rec), "--no-browser", "--device", "cpu"]) == 0
+    got = open_dataset(rec)
+    assert {"depth", "depth_side", "camera_skew"} <= set(got.keys) and got.n_frames == 3
+    assert [c["name"] for c in got.attrs["cameras"]] == ["front", "side"]
+    assert float(np.max(got.load(["camera_skew"])["camera_skew"])) == 0.0  # rendered at the same instant
     one = make_task("drill", "allegro", TaskConfig(num_points=256, crop=task.crop))
     try:
         with pytest.raises(DeploymentError, match="fuses the clouds of camera.s. front; the training data fused "

@@ -66,8 +66,9 @@ class SimRobot(RobotInterface):
                               d.qpos[self.task._joint_qadr].astype(np.float32),
                               d.qvel[self.task._joint_dadr].astype(np.float32))
 
-    def camera(self):
-        """The task camera as a `CameraSource` that renders under the robot's lock (safe beside `realtime`)."""
+    def camera(self, name: str | None = None):
+        """The task camera (or the one ``name`` d) as a `CameraSource` that renders under the robot's lock (safe
+        beside `realtime`)."""
         from dp3_toolkit.collect.sim.sim_camera import MujocoCameraSource
 
         robot = self
@@ -77,7 +78,7 @@ class SimRobot(RobotInterface):
                 with robot._lock:
                     return super()._read()
 
-        return _Locked(self.task)
+        return _Locked(self.task, name)
 
     def command_tcp(self, position: np.ndarray, rotation: np.ndarray) -> None:
         with self._lock:

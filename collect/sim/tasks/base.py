@@ -139,6 +139,11 @@ class Task(ABC):
         if self.config.render and not self.config.camera_source:
             self.cameras = [DepthCamera(self.model, name, self.config.camera) for name in self.config.cameras]
             self.camera = self.cameras[0]
+        # the fixed cameras' description, kept for the metadata after the renderers are closed
+        self._camera_specs = [
+            {"name": c.camera_name, "width": self.config.camera.width, "height": self.config.camera.height,
+             "intrinsics": c.intrinsics.tolist(), "extrinsics": c.extrinsics(self.data).tolist(),
+             "depth_key": "depth" if i == 0 else f"depth_{c.camera_name}"} for i, c in enumerate(self.cameras)]
         self.pointcloud = PointCloudProcessor(
             PointCloudConfig(
                 num_points=self.config.num_points,
@@ -427,19 +432,15 @@ class Task(ABC):
         """What a dataset needs to interpret and regenerate this task's observations."""
         cam: dict[str, Any] = {"name": self.config.cameras[0], "width": self.config.camera.width,
                                "height": self.config.camera.height}
-        if self.camera is not None:
-            cam["intrinsics"] = self.camera.intrinsics.tolist()
-            cam["extrinsics"] = self.camera.extrinsics(self.data).tolist()
+        if self._camera_specs:
+            cam["intrinsics"] = self._camera_specs[0]["intrinsics"]
+            cam["extrinsics"] = self._camera_specs[0]["extrinsics"]
         if self.external is not None:
             cam = camera_metadata(self.external, self.config.camera_source, self.calibration, self.config.calibration)
         joint_names = [*self.robot.roles.arm_joints, *self.robot.roles.tool_joints]
         extra: dict[str, Any] = {}
-        if len(self.cameras) > 1:  # every camera, in fusion order: the first is ``camera`` (its depth is ``depth``)
-            extra["cameras"] = [
-                {"name": c.camera_name, "width": self.config.camera.width, "height": self.config.camera.height,
-                 "intrinsics": c.intrinsics.tolist(), "extrinsics": c.extrinsics(self.data).tolist(),
-                 "depth_key": "depth" if i == 0 else f"depth_{c.camera_name}"}
-                for i, c in enumerate(self.cameras)]
+        if len(self._camera_specs) > 1:  # every camera, in fusion order: the first is ``camera`` (depth ``depth``)
+            extra["cameras"] = [dict(c) for c in self._camera_specs]
         return {
             "task": self.name,
             "robot": self.robot.name,
