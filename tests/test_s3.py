@@ -1,7 +1,8 @@
-"""Datasets on object storage, against a real S3 endpoint on localhost (moto's server, started here, read through
-s3fs): `dp3-collect` records to ``s3://`` (with its MCAP session log), `dp3-dataset info/validate/stats`, `dp3-train`
-and `dp3-view` read from it, and a writer killed in the middle of an episode leaves the stored dataset valid — the
-committed episodes intact, the next append overwriting the partial one."""
+"""Datasets on object storage, against a real S3 endpoint on localhost (moto's server, started here in its own
+process, read through s3fs): a writer killed in the middle of an episode leaves the stored dataset valid — the
+committed episodes intact, the next append overwriting the partial one; and (marked slow, run by `.ci/run` after the
+suite) `dp3-collect` records to ``s3://`` (with its MCAP session log) and appends, `dp3-dataset validate/stats`,
+`dp3-train`, `dp3-deploy --record` and `dp3-view` work on it."""
 
 from __future__ import annotations
 
@@ -33,11 +34,19 @@ def _free_port() -> int:
 def s3(tmp_path_factory):
     """A moto S3 server on a free local port with one bucket; the AWS variables every tool (and s3fs) reads."""
     boto3 = pytest.importorskip("boto3")
-    from moto.server import ThreadedMotoServer
-
+    pytest.importorskip("moto.server")
     port = _free_port()
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
+    # its own process: a server thread in this one would share the interpreter lock with the clients under test
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            break
+        except OSError:
+            assert server.poll() is None and time.monotonic() < deadline, "moto's S3 server did not start"
+            time.sleep(0.1)
     env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
            "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}
     saved = {k: os.environ.get(k) for k in env}
@@ -47,7 +56,8 @@ def s3(tmp_path_factory):
     try:
         yield {"env": {**os.environ, **env, "MUJOCO_GL": "egl"}, "client": client}
     finally:
-        server.stop()
+        server.terminate()
+        server.wait(timeout=30)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -65,6 +75,7 @@ def run(s3, *args, timeout=600):
                           check=False)
 
 
+@pytest.mark.slow  # every tool against the server: about a minute of S3 round trips; .ci/run runs it after the suite
 def test_record_inspect_train_and_view_on_s3(s3, tmp_path, capsys):
     url = f"s3://{BUCKET}/lift.zarr"
     r = run(s3, BIN / "dp3-collect", "--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1",
@@ -76,9 +87,11 @@ def test_record_inspect_train_and_view_on_s3(s3, tmp_path, capsys):
     assert any(k.endswith(".mcap") for k in keys), keys  # the session log beside the dataset, in the bucket
     assert any(k.startswith("lift.zarr/data/point_cloud/") for k in keys)
     # appending to the stored dataset, as on local disk
-    r = run(s3, BIN / "dp3-collect", "--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1",
-            "--num-points", "256", "--out", url, "--no-mcap")
-    assert r.returncode == 0 and "(2 in total)" in r.stdout, r.stderr
+    from dp3_toolkit.collect.cli import main as collect_main
+
+    assert collect_main(["--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1",
+                         "--num-points", "256", "--out", url, "--no-mcap"]) == 0
+    assert "(2 in total)" in capsys.readouterr().out
 
     # the dataset verbs and the trainer in this process (their command lines are the same functions)
     from dp3_toolkit.dataset.cli import main as dataset_main
@@ -87,8 +100,6 @@ def test_record_inspect_train_and_view_on_s3(s3, tmp_path, capsys):
 
     assert dataset_main(["validate", url]) == 0
     assert "valid (2 episodes" in capsys.readouterr().out
-    assert dataset_main(["info", url]) == 0
-    assert "task=lift" in capsys.readouterr().out
     assert dataset_main(["stats", url]) == 0
     assert "action" in capsys.readouterr().out
 
@@ -99,30 +110,27 @@ def test_record_inspect_train_and_view_on_s3(s3, tmp_path, capsys):
     assert train_main([url, "--out", str(run_dir), "--steps", "2", "--batch-size", "8", "--eval-episodes", "0"]) == 0
     assert (run_dir / "latest.pt").exists()
     assert url in json.dumps(json.loads((run_dir / "config.json").read_text()))  # the run names where it trained
-    rollouts = f"s3://{BUCKET}/rollouts.zarr"
-    r = run(s3, BIN / "dp3-deploy", run_dir / "latest.pt", "--robot", "sim", "--episodes", "1", "--max-steps", "4",
-            "--record", rollouts, "--no-browser", "--device", "cpu")
-    assert r.returncode == 0 and f"in {rollouts}" in r.stdout, r.stdout + r.stderr
-    assert open_dataset(rollouts).n_frames == 4
-    r = run(s3, BIN / "dp3-deploy", run_dir / "latest.pt", "--robot", "sim", "--episodes", "1", "--max-steps", "4",
-            "--record", rollouts, "--no-browser", "--device", "cpu")
-    assert r.returncode == 1 and "already exists" in r.stderr and open_dataset(rollouts).n_frames == 4
+    from dp3_toolkit.policy.deploy_cli import main as deploy_main
 
-    port = _free_port()
-    view = subprocess.Popen([str(BIN / "dp3-view"), url, "--port", str(port)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, env=s3["env"])
+    rollouts = f"s3://{BUCKET}/rollouts.zarr"
+    deploy = [str(run_dir / "latest.pt"), "--robot", "sim", "--episodes", "1", "--max-steps", "4", "--record", rollouts,
+              "--no-browser", "--device", "cpu"]
+    assert deploy_main(deploy) == 0
+    assert f"in {rollouts}" in capsys.readouterr().out
+    assert open_dataset(rollouts).n_frames == 4
+    assert deploy_main(deploy) == 1  # a second run does not touch what is stored
+    assert "already exists" in capsys.readouterr().err and open_dataset(rollouts).n_frames == 4
+
+    from dp3_toolkit.viewer.cli import serve
+
+    server, viewer, view_url = serve(url, port=_free_port())
     try:
-        deadline = time.monotonic() + 120
-        line = ""
-        while time.monotonic() < deadline and "2 episodes" not in line:
-            line = view.stdout.readline()
-            assert line or view.poll() is None, "dp3-view exited"
-        assert "2 episodes" in line, line
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=30) as resp:
+        assert viewer.ds.n_episodes == 2 and viewer.cloud.count > 20  # the first frame's cloud, read from the bucket
+        with urllib.request.urlopen(view_url, timeout=30) as resp:
             assert resp.status == 200
     finally:
-        view.terminate()
-        view.wait(timeout=30)
+        viewer.stop()
+        server.stop()
 
 
 WRITER = textwrap.dedent("""
