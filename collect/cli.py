@@ -82,7 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "sim:side fuses both), realsense (the first connected "
                          "RealSense), realsense:SERIAL, realsense-file:PATH (a RealSense recording played back), or "
                          "mcap:PATH[,DEPTH_TOPIC,INFO_TOPIC] (a ROS 2 recording); a real camera needs --calibration")
-    ap.add_argument("--calibration", metavar="FILE", help="dp3-calibrate file placing a real camera in the base frame")
+    ap.add_argument("--calibration", metavar="FILE", action="append",
+                    help="dp3-calibrate file placing a real camera in the base frame; with several real --camera, one "
+                         "--calibration each, in the same order")
+    ap.add_argument("--max-camera-skew", type=float, default=0.05, metavar="S",
+                    help="several real cameras: the most their matched frames may be apart, seconds (default 0.05)")
     ap.add_argument("--camera-filters", default="", metavar="LIST",
                     help="real camera: comma-separated RealSense post-processing filters applied to depth, in order "
                          "(decimation, threshold, spatial, temporal, hole_filling)")
@@ -161,9 +165,18 @@ def _cameras(args: argparse.Namespace) -> None:
     if sim and len(sim) != len(specs):
         raise ValueError(f"--camera {' --camera '.join(specs)}: the simulated cameras cannot be fused with a real one "
                          f"here; record the simulated workcell's cameras together, or one real camera")
+    cals = args.calibration or []
     if not sim and len(specs) > 1:
-        raise ValueError(f"--camera given {len(specs)} times with real cameras: fusing several real cameras is not "
-                         f"available yet; record with one (or fuse the workcell's: --camera sim --camera sim:side)")
+        if not _is_interface(args.robot):
+            raise ValueError(f"--camera given {len(specs)} times: several real cameras are fused through the robot "
+                             f"interface (--robot sim, franka:HOST, xarm:IP, ur:IP), not beside the in-process workcell")
+        if len(cals) != len(specs):
+            raise ValueError(f"{len(specs)} real cameras need {len(specs)} --calibration files, one per --camera in "
+                             f"the same order; got {len(cals)}")
+    if len(cals) > max(1, len(specs) if not sim else 1):
+        raise ValueError(f"{len(cals)} --calibration files for {len(specs)} camera(s): one per real camera")
+    args.cameras, args.calibrations = (specs, cals) if not sim else ([], cals)
+    args.calibration = cals[0] if cals else None
     from dp3_toolkit.collect.sim.tasks.base import CAMERAS
 
     bad = [n for n in names if n not in CAMERAS]
@@ -373,9 +386,11 @@ def _run_interface(args: argparse.Namespace) -> int:
                          robot_name=robot_name, extrinsics=extrinsics,
                          home_rotation=home if home is not None else (inner.home_rotation if sim else None),
                          reset_scene=inner.reset if sim else None, detector=inner.is_success if sim else None,
-                         max_steps=inner.max_steps if sim else 600, rgb=args.rgb, camera_spec=args.camera,
-                         calibration=cal, calibration_path=args.calibration,
-                         extra_metadata=inner.task_metadata if sim else None)
+                         max_steps=inner.max_steps if sim else 600, rgb=args.rgb,
+                         camera_spec=args.cameras if len(args.cameras) > 1 else args.camera,
+                         calibration=cal, calibration_path=args.calibrations if len(args.cameras) > 1 else
+                         args.calibration, extra_metadata=inner.task_metadata if sim else None,
+                         max_camera_skew=args.max_camera_skew)
     except BaseException:
         inner.close()
         raise
@@ -402,25 +417,40 @@ def _run_interface(args: argparse.Namespace) -> int:
 
 
 def _interface_camera(args, robot, sim: bool):
-    """The camera, how its frames are placed in the base frame, and the calibration (None for the sim camera)."""
+    """The cameras, how each one's frames are placed in the base frame, and their calibrations (one of each per
+    real --camera, in order; the simulated camera alone needs no calibration)."""
     if args.camera == "sim":
         return robot.camera(), None, None
+    opened = []
+    try:
+        for spec, path in zip(args.cameras, args.calibrations):
+            opened.append(_real_camera(args, spec, path))
+    except BaseException:
+        for cam, _, _ in opened:
+            cam.close()
+        raise
+    if len(opened) == 1:
+        return opened[0]
+    return [o[0] for o in opened], [o[1] for o in opened], [o[2] for o in opened]
+
+
+def _real_camera(args, spec: str, path: str):
+    from dp3_toolkit.collect.errors import CalibrationError
     from dp3_toolkit.collect.hardware.calibration import Calibration
     from dp3_toolkit.collect.hardware.cameras import open_camera
-    from dp3_toolkit.collect.errors import CalibrationError
 
-    cal = Calibration.load(args.calibration)
+    cal = Calibration.load(path)
     fixed = cal.camera_to_base() if cal.setup == "eye_to_hand" else None
-    cam = open_camera(args.camera, fixed, tuple(f for f in args.camera_filters.split(",") if f))
+    cam = open_camera(spec, fixed, tuple(f for f in args.camera_filters.split(",") if f))
     first = cam.peek()
     if first is None:
         cam.close()
-        raise ValueError(f"camera {args.camera} delivered no frame")
+        raise ValueError(f"camera {spec} delivered no frame")
     h, w = first.depth.shape
     if (w, h) != (cal.width, cal.height) or not np.allclose(first.intrinsics, cal.intrinsics, rtol=0.01, atol=0.5):
         cam.close()
-        raise CalibrationError(f"calibration {args.calibration} was made for a {cal.width}×{cal.height} image with "
-                               f"fx {cal.intrinsics[0, 0]:.1f}; camera {args.camera} delivers {w}×{h} with fx "
+        raise CalibrationError(f"calibration {path} was made for a {cal.width}×{cal.height} image with "
+                               f"fx {cal.intrinsics[0, 0]:.1f}; camera {spec} delivers {w}×{h} with fx "
                                f"{first.intrinsics[0, 0]:.1f}: calibrate that stream (dp3-calibrate)")
     return cam, (lambda state, frame: cal.camera_to_base(state.tcp_matrix)), cal
 

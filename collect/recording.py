@@ -41,7 +41,7 @@ class EpisodeBuffer:
             "timestamp": np.float64(t - self.t0),
         }
         for key, value in obs.items():  # the cloud, and every camera's depth and colour
-            if key in ("point_cloud", "depth") or key.startswith("depth_"):
+            if key in ("point_cloud", "depth", "camera_skew") or key.startswith("depth_"):
                 row[key] = value
             elif key == "rgb" or key.startswith("rgb_"):
                 row["img" + key[3:]] = value

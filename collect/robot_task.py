@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from dp3_toolkit.collect.sim.camera import CameraConfig
+from dp3_toolkit.collect.hardware.camera_rig import MAX_SKEW, CameraRig
 from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource, camera_metadata, frame_points
 from dp3_toolkit.collect.errors import CameraSourceError, WorkcellError
 from dp3_toolkit.collect.hardware.robot_io.base import RobotIOError, RobotState
@@ -57,24 +58,45 @@ class RobotTask:
     reference of the recorded rotation vectors (default: the TCP orientation when the session starts);
     ``processing`` the cloud settings (default: FPS to ``num_points`` inside ``crop``), ``extra_metadata`` dataset
     attributes to add (e.g. the simulated scene's randomization).
+
+    Several cameras: ``camera`` (and ``extrinsics``, ``camera_spec``, ``calibration``, ``calibration_path``) given
+    as lists, one entry per camera. Their frames are matched by timestamp (`CameraRig`, at most ``max_camera_skew``
+    seconds apart; the skew is recorded per frame as ``camera_skew``), each placed by its own pose and the points
+    processed together once; the first camera's depth is ``depth``, the others' ``depth_cam1``, ``depth_cam2``, ….
     """
 
     realtime = True  # the collector reads a fresh observation at the start of every tick
     model = data = None  # no MuJoCo scene to draw in the browser
 
-    def __init__(self, name: str, robot: SafeRobot, camera: CameraSource, *, crop: CropBox,
+    def __init__(self, name: str, robot: SafeRobot, camera: CameraSource | list[CameraSource], *, crop: CropBox,
                  control_hz: float = 10.0, num_points: int = 1024, robot_name: str | None = None,
-                 extrinsics: Callable[[RobotState, CameraFrame], np.ndarray] | None = None,
+                 extrinsics: Callable[[RobotState, CameraFrame], np.ndarray] | None | list = None,
                  home_rotation: np.ndarray | None = None, reset_scene: Callable[[int | None], None] | None = None,
                  detector: Callable[[], bool] | None = None, max_steps: int = 600, rgb: bool = False,
                  camera_spec: str = "", calibration: Any = None, calibration_path: str | None = None,
-                 processing: PointCloudConfig | None = None, extra_metadata: dict[str, Any] | None = None) -> None:
+                 processing: PointCloudConfig | None = None, extra_metadata: dict[str, Any] | None = None,
+                 max_camera_skew: float = MAX_SKEW) -> None:
         if not isinstance(robot, SafeRobot):
             raise WorkcellError("RobotTask records through the safety layer: wrap the robot in SafeRobot")
-        self.name, self.safe, self.camera = name, robot, camera
-        self.extrinsics, self.reset_scene, self.detector = extrinsics, reset_scene, detector
+        cams = list(camera) if isinstance(camera, (list, tuple)) else [camera]
+        n = len(cams)
+
+        def each(v: Any) -> list:
+            out = list(v) if isinstance(v, (list, tuple)) else [v] * n if n == 1 or v in (None, "") else None
+            if out is None or len(out) != n:
+                raise WorkcellError(f"{n} cameras need one extrinsics, spec and calibration each")
+            return out
+
+        self.name, self.safe, self.cameras = name, robot, cams
+        self.camera = cams[0]
+        self._extrinsics, self.reset_scene, self.detector = each(extrinsics), reset_scene, detector
+        self.extrinsics = self._extrinsics[0]
         self.crop, self.max_steps, self.steps, self.seed = crop, max_steps, 0, None
-        self.camera_spec, self.calibration, self.calibration_path = camera_spec, calibration, calibration_path
+        self._specs, self._cals, self._cal_paths = each(camera_spec), each(calibration), each(calibration_path)
+        self.camera_spec, self.calibration, self.calibration_path = self._specs[0], self._cals[0], self._cal_paths[0]
+        #: the cameras' names in the dataset: the first one's depth is ``depth``, the others' ``depth_<name>``
+        self.camera_names = ["cam0", *(f"cam{i}" for i in range(1, n))]
+        self.rig = CameraRig(cams, self.camera_names, max_camera_skew) if n > 1 else None
         state = robot.state()
         n_tool = len(np.atleast_1d(state.tool))
         self.tool_low = np.asarray(robot.tool_low, float).reshape(-1)
@@ -93,9 +115,13 @@ class RobotTask:
         tool_joints = names[n_arm:] if len(names) > n_arm else tool_names
         self.robot = RobotInfo(robot_name or robot.name.split(":")[0], "hand" if kind == "hand" else "gripper",
                                _Roles(arm, tool_joints))
-        first = camera.peek()
-        if first is None:
-            raise CameraSourceError(f"camera {camera_spec or camera.info.get('kind', '')!r} delivered no frame")
+        for cam, spec in zip(cams, self._specs):
+            peeked = cam.peek()
+            if peeked is None:
+                raise CameraSourceError(f"camera {spec or cam.info.get('kind', '')!r} delivered no frame")
+            if rgb and peeked.color is None:
+                raise CameraSourceError(f"camera {spec!r} gives no colour on the depth grid: drop --rgb")
+        first = self.camera.peek()
         self.config = TaskConfig(control_hz=control_hz, num_points=num_points, crop=crop, render=False,
                                  camera=CameraConfig(first.depth.shape[1], first.depth.shape[0], rgb=rgb))
         if rgb and first.color is None:
@@ -140,16 +166,28 @@ class RobotTask:
             time.sleep(period)
 
     def observe(self) -> dict[str, np.ndarray]:
-        """The newest frame and robot reading as a simulated task's observation."""
-        frame = self.camera.read()
-        if frame is None:
-            raise CameraSourceError(f"camera {self.camera_spec!r} stopped delivering frames")
+        """The newest frame (of every camera, matched by timestamp) and robot reading as a simulated task's
+        observation."""
+        skew = None
+        if self.rig is None:
+            frames = [self.camera.read()]
+        else:
+            matched = self.rig.read()
+            frames = matched.frames if matched is not None else [None]
+            skew = matched.skew if matched is not None else None
+        if any(f is None for f in frames):
+            raise CameraSourceError(f"camera {', '.join(self._specs)!r} stopped delivering frames")
         s = self.safe.state()
         self._state = s
-        T = self.extrinsics(s, frame) if self.extrinsics is not None else frame.extrinsics
-        if T is None:
-            raise CameraSourceError(f"camera {self.camera_spec!r} has no pose in the base frame: pass --calibration")
-        points, colors = frame_points(frame, T, False)
+        parts = []
+        for frame, ext, spec in zip(frames, self._extrinsics, self._specs):
+            T = ext(s, frame) if ext is not None else frame.extrinsics
+            if T is None:
+                raise CameraSourceError(f"camera {spec!r} has no pose in the base frame: pass --calibration")
+            parts.append(frame_points(frame, T, False))
+        points = parts[0][0] if len(parts) == 1 else np.concatenate([p for p, _ in parts])
+        colors = None
+        frame = frames[0]
         tool = np.atleast_1d(s.tool).astype(float)
         joints = s.joints if s.joints is not None else np.concatenate([s.joint_pos, tool])
         vel = s.joint_vel if s.joint_vel is not None else np.zeros(len(joints))
@@ -158,6 +196,12 @@ class RobotTask:
                "point_cloud": self.pointcloud(points, colors)}
         if self.config.camera.rgb:
             obs["rgb"] = frame.color
+        for name, f in zip(self.camera_names[1:], frames[1:]):
+            obs[f"depth_{name}"] = f.depth
+            if self.config.camera.rgb:
+                obs[f"rgb_{name}"] = f.color
+        if skew is not None:
+            obs["camera_skew"] = np.float32(skew)
         self._obs = obs
         return obs
 
@@ -209,6 +253,7 @@ class RobotTask:
             "control_hz": self.config.control_hz,
             "action_mode": "absolute",
             "camera": camera_metadata(self.camera, self.camera_spec, self.calibration, self.calibration_path),
+            **({"cameras": self._cameras_metadata()} if self.rig is not None else {}),
             "crop_box": self.crop.as_list(),
             "num_points": self.config.num_points,
             "point_channels": self.pointcloud.config.channels,
@@ -225,10 +270,20 @@ class RobotTask:
             **self.extra_metadata,
         }
 
+    def _cameras_metadata(self) -> list[dict[str, Any]]:
+        out = []
+        for i, (cam, spec, cal, path) in enumerate(zip(self.cameras, self._specs, self._cals, self._cal_paths)):
+            meta = camera_metadata(cam, spec, cal, path)
+            meta["device"], meta["name"] = meta.get("name"), self.camera_names[i]
+            meta["depth_key"] = "depth" if i == 0 else f"depth_{self.camera_names[i]}"
+            out.append(meta)
+        return out
+
     def close(self) -> None:
         try:
             self.safe.stop()
         except RobotIOError:
             pass  # the robot is gone; nothing left to stop
-        self.camera.close()
+        for cam in self.cameras:
+            cam.close()
         self.safe.close()

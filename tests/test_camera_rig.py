@@ -120,7 +120,7 @@ def test_two_cameras_recorded_trained_and_evaluated_together(tmp_path):
 
 @pytest.mark.parametrize("cameras, message", [
     (["sim", "realsense"], "cannot be fused with a real one"),
-    (["realsense:1", "realsense:2"], "not available yet"),
+    (["realsense:1", "realsense:2"], "several real cameras are fused through the robot interface"),
     (["sim", "sim:top"], "the workcell's cameras are sim:front, sim:side"),
 ])
 def test_camera_combinations_that_cannot_be_recorded_are_one_error(tmp_path, cameras, message):
@@ -168,3 +168,53 @@ def test_the_rig_matches_frames_by_timestamp_and_refuses_cameras_that_drift_apar
         rig.read()
     with pytest.raises(CameraSourceError, match="one name per camera"):
         CameraRig([_Replay(d, K, [0.0])], ["a", "b"])
+
+
+def test_two_real_camera_recordings_fused_through_the_robot_interface(tmp_path):
+    """Two RealSense recordings (written by pyrealsense2), each placed by its own calibration, beside the workcell
+    behind the robot interface: the cloud is both cameras' points processed once, both depths are kept with the
+    skew, and the metadata holds both cameras; dp3-collect refuses a second camera without its calibration."""
+    from dp3_toolkit.collect.hardware.calibration import Calibration
+    from dp3_toolkit.collect.hardware.cameras import open_camera
+    from dp3_toolkit.collect.hardware.realsense import StreamIntrinsics
+    from dp3_toolkit.collect.hardware.robot_io import SafeRobot, SafetyLimits
+    from dp3_toolkit.collect.robot_task import RobotTask
+    from dp3_toolkit.collect.sim import SimRobot
+    from test_collect_camera import COLOR, calibration, camera_to_base, make_recording
+
+    recs, cals, poses = [], [], [camera_to_base(), camera_to_base()]
+    poses[1][:3, 3] += [0.0, 0.25, 0.05]  # the second camera 25 cm to the side
+    for i in range(2):
+        (tmp_path / str(i)).mkdir()
+        recs.append(make_recording(tmp_path / str(i), 12))
+        path = calibration(tmp_path / str(i), StreamIntrinsics.from_rs(COLOR).K)
+        cal = Calibration.load(path)
+        cal.T = poses[i]
+        cals.append(cal.save(path))
+    sources = [open_camera(f"realsense-file:{r}", p) for r, p in zip(recs, poses)]
+    task = make_task("lift", "gripper", TaskConfig(render=False))
+    robot = SafeRobot(SimRobot.from_task(task), SafetyLimits(workspace=(task.crop.low, task.crop.high), period=0.1))
+    loaded = [Calibration.load(c) for c in cals]
+    rt = RobotTask("lift", robot, sources, crop=task.crop, num_points=128, robot_name="gripper",
+                   extrinsics=[None, None], camera_spec=[f"realsense-file:{r}" for r in recs], calibration=loaded,
+                   calibration_path=[str(c) for c in cals])
+    try:
+        obs = rt.observe()
+        assert obs["depth"].shape == obs["depth_cam1"].shape and obs["point_cloud"].shape == (128, 3)
+        assert 0.0 <= float(obs["camera_skew"]) <= 0.05
+        with open_camera(f"realsense-file:{recs[0]}", poses[0]) as a, open_camera(f"realsense-file:{recs[1]}",
+                                                                                 poses[1]) as b:
+            np.testing.assert_array_equal(fused_cloud([a.read(), b.read()], rt.pointcloud), obs["point_cloud"])
+        meta = rt.metadata()
+        assert [c["name"] for c in meta["cameras"]] == ["cam0", "cam1"]
+        assert [c["depth_key"] for c in meta["cameras"]] == ["depth", "depth_cam1"]
+        np.testing.assert_allclose(meta["cameras"][1]["extrinsics"], poses[1])
+        assert meta["cameras"][1]["device"] == "realsense:123456789012"
+    finally:
+        rt.close()
+        task.close()
+    out = tmp_path / "x.zarr"
+    r = subprocess.run([str(BIN / "dp3-collect"), "--robot", "sim", "--camera", f"realsense-file:{recs[0]}", "--camera",
+                        f"realsense-file:{recs[1]}", "--calibration", str(cals[0]), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 1 and "2 real cameras need 2 --calibration files" in r.stderr and not out.exists()
