@@ -115,6 +115,7 @@ def test_console_script_help(venv, tmp_path, command):
     assert r.returncode == 0 and "usage" in r.stdout.lower(), r.stdout + r.stderr
 
 
+@pytest.mark.slow  # the whole main job from a fresh wheel install (~1.5 min): .ci/run's slow half
 def test_main_job_runs_from_the_wheel(venv, tmp_path):
     """The README's main job (.ci/demo.sh), miniaturised, with the wheel's commands: record → validate → train with
     in-training rollouts → evaluate → viewer serving its page."""

@@ -1,8 +1,8 @@
 """Datasets on object storage, against a real S3 endpoint on localhost (moto's server, started here in its own
-process, read through s3fs): a writer killed in the middle of an episode leaves the stored dataset valid — the
-committed episodes intact, the next append overwriting the partial one; and (marked slow, run by `.ci/run` after the
-suite) `dp3-collect` records to ``s3://`` (with its MCAP session log) and appends, `dp3-dataset validate/stats`,
-`dp3-train`, `dp3-deploy --record` and `dp3-view` work on it."""
+process, read through s3fs; both tests marked slow, run by `.ci/run` after the suite): a writer killed in the middle
+of an episode leaves the stored dataset valid — the committed episodes intact, the next append overwriting the
+partial one; `dp3-collect` records to ``s3://`` (with its MCAP session log) and appends, `dp3-dataset
+validate/stats`, `dp3-train`, `dp3-deploy --record` and `dp3-view` work on it."""
 
 from __future__ import annotations
 
@@ -148,6 +148,7 @@ WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # a writer process killed against the S3 server (~25 s): .ci/run's slow half
 def test_a_writer_killed_mid_episode_leaves_the_stored_dataset_valid(s3, tmp_path):
     from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
 

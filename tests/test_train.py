@@ -90,6 +90,7 @@ def _weights(path):
     return load_checkpoint(path)["model"]
 
 
+@pytest.mark.slow  # two training processes, one killed (~50 s): .ci/run's slow half
 def test_resume_after_kill_9_continues_at_the_same_step(lift, tmp_path):
     ref = tmp_path / "ref"
     assert _train(str(lift), "--out", str(ref), "--steps", "36", "--checkpoint-every", "12", *FAST).returncode == 0
@@ -156,6 +157,7 @@ def test_refusals(lift, tmp_path, capsys):
     assert r.returncode == 1 and "no such checkpoint" in r.stderr
 
 
+@pytest.mark.slow  # rollouts in worker processes, a video and an ONNX export (~1 min): .ci/run's slow half
 def test_eval_cli_workers_video_and_onnx(lift_run, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="onnxruntime is in the test extra (.ci/setup.sh --test)")
     run = lift_run[1].parent  # the session's trained checkpoint
