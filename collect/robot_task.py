@@ -23,7 +23,7 @@ import numpy as np
 
 from dp3_toolkit.collect.sim.camera import CameraConfig
 from dp3_toolkit.collect.hardware.camera_rig import MAX_SKEW, CameraRig
-from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource, camera_metadata, frame_points
+from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource, camera_metadata, frame_points, merge_points
 from dp3_toolkit.collect.errors import CameraSourceError, WorkcellError
 from dp3_toolkit.collect.hardware.robot_io.base import RobotIOError, RobotState
 from dp3_toolkit.collect.hardware.robot_io.safety import SafeRobot
@@ -124,8 +124,6 @@ class RobotTask:
         first = self.camera.peek()
         self.config = TaskConfig(control_hz=control_hz, num_points=num_points, crop=crop, render=False,
                                  camera=CameraConfig(first.depth.shape[1], first.depth.shape[0], rgb=rgb))
-        if rgb and first.color is None:
-            raise CameraSourceError(f"camera {camera_spec!r} gives no colour on the depth grid: drop --rgb")
         self.pointcloud = PointCloudProcessor(processing or PointCloudConfig(num_points=num_points, crop=crop))
         self.extra_metadata = dict(extra_metadata or {})
         self._start = (state.tcp_position.copy(), state.tcp_rotation.copy(), np.atleast_1d(state.tool).copy())
@@ -185,8 +183,7 @@ class RobotTask:
             if T is None:
                 raise CameraSourceError(f"camera {spec!r} has no pose in the base frame: pass --calibration")
             parts.append(frame_points(frame, T, False))
-        points = parts[0][0] if len(parts) == 1 else np.concatenate([p for p, _ in parts])
-        colors = None
+        points, colors = merge_points(parts)
         frame = frames[0]
         tool = np.atleast_1d(s.tool).astype(float)
         joints = s.joints if s.joints is not None else np.concatenate([s.joint_pos, tool])

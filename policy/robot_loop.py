@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 from dp3_toolkit.collect.hardware.camera_rig import CameraRig, RigFrame
-from dp3_toolkit.collect.hardware.camera_source import CameraSource, frame_points
+from dp3_toolkit.collect.hardware.camera_source import CameraSource, frame_points, merge_points
 from dp3_toolkit.collect.errors import CameraSourceError
 from dp3_toolkit.collect.hardware.robot_io.base import RobotInterface, RobotIOError, RobotState
 from dp3_toolkit.collect.rotations import matrix_to_rotvec, rotvec_to_matrix
@@ -173,9 +173,7 @@ class RobotRunner:
             use_rgb = p.processing is not None and p.processing.use_rgb
             parts = [frame_points(f, self.extrinsics(state, f) if self.extrinsics is not None else f.extrinsics,
                                   use_rgb) for f in shots]
-            points = parts[0][0] if len(parts) == 1 else np.concatenate([q for q, _ in parts])
-            colors = parts[0][1] if len(parts) == 1 else (
-                None if any(c is None for _, c in parts) else np.concatenate([c for _, c in parts]))
+            points, colors = merge_points(parts)
             obs = {"points": points, "colors": colors, "agent_pos": self.agent_pos(state)}
             p.observe(obs)
             t2 = time.perf_counter()

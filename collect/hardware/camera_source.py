@@ -128,11 +128,15 @@ def fused_cloud(frames: list[CameraFrame], processor: PointCloudProcessor,
     if not frames or len(extrinsics) != len(frames):
         raise CameraSourceError(f"{len(frames)} frame(s) but {len(extrinsics)} camera pose(s): one pose per frame")
     parts = [_cropped_points(f, processor, T if T is not None else f.extrinsics) for f, T in zip(frames, extrinsics)]
+    return processor(*merge_points(parts))
+
+
+def merge_points(parts: list[tuple[np.ndarray, np.ndarray | None]]) -> tuple[np.ndarray, np.ndarray | None]:
+    """Several cameras' (points, colours) as one set, in camera order; colours only if every camera has them."""
     if len(parts) == 1:
-        return processor(*parts[0])
-    points = np.concatenate([p for p, _ in parts])
+        return parts[0]
     colors = None if any(c is None for _, c in parts) else np.concatenate([c for _, c in parts])
-    return processor(points, colors)
+    return np.concatenate([p for p, _ in parts]), colors
 
 
 def _cropped_points(frame: CameraFrame, processor: PointCloudProcessor, T: np.ndarray | None
