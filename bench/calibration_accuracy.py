@@ -1,18 +1,23 @@
 """Hand–eye accuracy with an imperfect robot: dp3-calibrate's solve against OpenCV's closed forms on the same views.
 
-Usage: python bench/calibration_accuracy.py [--sets 10] [--views 15] [--robot-mm 0.5] [--robot-deg 0.02]
+Usage: python bench/calibration_accuracy.py [--sets 10] [--views 15] [--robot-mm 0.5] [--robot-deg 0.02] [--sim]
 
 Per set-up and per random view set (`collect/sim/board_views.py`: 1280×720, blur, pixel noise, the robot poses
 perturbed by --robot-mm and --robot-deg in random directions), every method solves the same views; the table gives
 each method's mean error against the truth (mm, degrees) over the sets, the methods `auto` chose, and how the
-reported jackknife uncertainty compares with the actual error.
+reported jackknife uncertainty compares with the actual error. ``--sim`` also runs `dp3-calibrate sim` (the
+MuJoCo workcell, whose arm reports its pose exactly) in both set-ups and prints its error against the model.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -27,7 +32,14 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=15)
     ap.add_argument("--robot-mm", type=float, default=0.5)
     ap.add_argument("--robot-deg", type=float, default=0.02)
+    ap.add_argument("--sim", action="store_true", help="also the simulated workcell's guided calibration")
     args = ap.parse_args()
+    if args.sim:
+        with tempfile.TemporaryDirectory() as tmp:
+            for setup in ("eye-to-hand", "eye-in-hand"):
+                r = subprocess.run([str(Path(sys.executable).parent / "dp3-calibrate"), "sim", "--setup", setup,
+                                    "--out", f"{tmp}/{setup}.json"], capture_output=True, text=True, check=True)
+                print(f"dp3-calibrate sim --setup {setup}: {r.stdout.strip().splitlines()[-1]}")
     noise = ViewNoise(robot_mm=args.robot_mm, robot_deg=args.robot_deg)
     rows = [*CLOSED_FORMS, "reprojection", "joint", "auto (dp3-calibrate)"]
     for setup in ("eye_to_hand", "eye_in_hand"):
