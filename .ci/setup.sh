@@ -4,13 +4,16 @@
 # --test also installs Chromium for the browser tests, downloads PyPI's `dataset` into .wheelhouse for the packaging
 # test, a zarr 2.12 environment (.venv-zarr2) for the interop test,
 # a pyrealsense2 2.57 environment (.venv-rs257) that writes an old-format .bag for the playback test,
-# and a MediaPipe environment (.venv-hand: the 'hand' extra, whose protobuf<5 cannot share .venv with onnx) for the
-# hand-tracking test on a real video.
+# a MediaPipe environment (.venv-hand: the 'hand' extra, whose protobuf<5 cannot share .venv with onnx) for the
+# hand-tracking test on a real video, and a LeRobot environment (.venv-lerobot: lerobot-dataset 0.4.4 pins
+# opencv<4.13) with Debian's FFmpeg libraries for its video decoder, for the LeRobot export/import test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 pkgs=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1)
-if [[ "${1:-}" == "--test" ]]; then pkgs+=(chromium); fi
+if [[ "${1:-}" == "--test" ]]; then
+  pkgs+=(chromium libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4)
+fi
 missing=()
 for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")
@@ -51,5 +54,11 @@ if [[ "${1:-}" == "--test" && ! -f .venv-hand/.complete ]]; then
   "${hpip[@]}" install -r .ci/requirements-hand.lock
   "${hpip[@]}" install --force-reinstall --no-deps opencv-python-headless==5.1.0.95  # over contrib's GUI build
   "${hpip[@]}" install --no-deps -e . && touch .venv-hand/.complete
+fi
+if [[ "${1:-}" == "--test" && ! -f .venv-lerobot/.complete ]]; then
+  # LeRobot's own LeRobotDataset class opens our exports and writes a dataset for the import test (tests/test_lerobot.py).
+  "$py" -m venv .venv-lerobot
+  .venv-lerobot/bin/python -m pip --disable-pip-version-check -q install -r .ci/requirements-lerobot.lock \
+    && touch .venv-lerobot/.complete
 fi
 echo "dp3-toolkit is set up in .venv"

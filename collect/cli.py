@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                          f"robot interface: sim[:ROBOT] (the workcell in its own real-time process), franka:HOST, "
                          f"xarm:IP, ur:IP")
     ap.add_argument("--task", help="task (default: the robot's short task: lift for gripper, hand_lift for allegro)")
+    ap.add_argument("--instruction", metavar="TEXT",
+                    help="the task in words, stored with every episode of this session (default: the built-in "
+                         "task's description, else the task name); LeRobot exports carry it as the episode's task")
     ap.add_argument("--out", help="dataset path (default data/<task>.zarr); an existing dataset is appended to")
     ap.add_argument("--source", choices=("keyboard", "hand", "scripted", "spacemouse", "gamepad"),
                     help="who drives the robot (default: keyboard for gripper, hand for allegro); spacemouse and "
@@ -222,6 +225,7 @@ def _run(args: argparse.Namespace) -> int:
                         camera_filters=tuple(f for f in args.camera_filters.split(",") if f),
                         cameras=args.sim_cameras)
     task = make_task(task_name, robot.name, config)
+    args.instruction = _instruction(args.instruction, getattr(task, "description", "") or task_name)
     driver = _hand_driver(args, task) if source == "hand" else None  # before the store: a bad source changes nothing
     device = _device(args, source)
     meta = dataset_metadata(task)
@@ -249,6 +253,14 @@ def _run(args: argparse.Namespace) -> int:
             log.close()
         if device is not None:
             device.device.close()
+
+
+def _instruction(given: str | None, default: str) -> str:
+    """--instruction, checked (one line of at most 256 characters), else ``default``."""
+    text = default if given is None else given.strip()
+    if not text or "\n" in text or len(text) > 256:
+        raise ValueError(f"--instruction must be one non-empty line of at most 256 characters, got {given!r}")
+    return text
 
 
 def _out_path(out: str) -> str | Path:
@@ -304,7 +316,7 @@ def _scripted(args, task_name, robot, config, writer, log, first_seed, out, resu
                                keep_failures=args.keep_failures, on_attempt=on_attempt, noise=args.expert_noise):
         idx = writer.add_episode(r.frames, seed=r.seed, success=r.success,
                                  source="scripted-noise" if args.expert_noise else "scripted",
-                                 start_time=r.start_time, duration=r.duration)
+                                 start_time=r.start_time, duration=r.duration, instruction=args.instruction)
         if log is not None:
             t_log = log_episode(log, log_task, r.frames, idx, r.seed, r.success, t_log) + 1.0
         bar.update(1)
@@ -364,13 +376,16 @@ def _run_interface(args: argparse.Namespace) -> int:
 
         robot_name = arg or "gripper"
         task_name = args.task or default_task(robot_name)
-        make_task(task_name, robot_name, TaskConfig(render=False)).close()  # a bad task name: the precise error
+        probe = make_task(task_name, robot_name, TaskConfig(render=False))  # a bad task name: the precise error
+        args.instruction = _instruction(args.instruction, probe.description or task_name)
+        probe.close()
         cfg = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
                          num_points=args.num_points, render=args.camera == "sim")
         inner = ProcessSimRobot(robot_name, task_name, cfg, seed=args.seed or 0)
         crop = CropBox(*map(tuple, inner.crop))
     else:
         robot_name, task_name = kind, args.task or "real"
+        args.instruction = _instruction(args.instruction, task_name)
         inner = open_robot(args.robot)
         box = args.crop or args.workspace
         crop = CropBox(tuple(box[:3]), tuple(box[3:]))
@@ -479,7 +494,7 @@ def _teleop(args, task, writer, log, first_seed, out, source, driver=None, devic
     if args.no_browser and not use_terminal and not recorded and device is None:
         raise ValueError("keyboard teleop needs a terminal (stdin is not a TTY) or the browser view")
     terminal = TerminalKeys() if use_terminal else None
-    collector = LiveCollector(task, writer, log, first_seed=first_seed, source=source,
+    collector = LiveCollector(task, writer, log, first_seed=first_seed, source=source, instruction=args.instruction,
                               keep_failures=args.keep_failures, max_episodes=args.episodes,
                               port=None if args.no_browser else args.port, host=args.host, terminal=terminal,
                               driver=driver, status_line=status_line, device=device)

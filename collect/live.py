@@ -62,6 +62,7 @@ class LiveCollector:
         *,
         first_seed: int = 0,
         source: str = "keyboard",
+        instruction: str = "",
         keep_failures: bool = False,
         max_episodes: int | None = None,
         port: int | None = 8080,
@@ -76,6 +77,7 @@ class LiveCollector:
         self.writer = writer
         self.log = log
         self.source = source
+        self.instruction = instruction
         self.keep_failures = keep_failures
         self.max_episodes = max_episodes
         self.terminal = terminal
@@ -183,7 +185,7 @@ class LiveCollector:
             return
         frames = self.buffer.arrays()
         idx = self.writer.add_episode(frames, seed=st.seed, success=st.success, source=self.source,
-                                      start_time=self.buffer.start_time,
+                                      start_time=self.buffer.start_time, instruction=self.instruction,
                                       duration=len(self.buffer) / self.task.config.control_hz)
         if self.log:
             self.log.log_event(time.time(), "save", idx, st.seed, st.success)

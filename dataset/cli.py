@@ -1,4 +1,4 @@
-"""``dp3-dataset``: inspect, check and edit DP3 zarr datasets, and move them to and from MCAP / PLY."""
+"""``dp3-dataset``: inspect, check and edit DP3 zarr datasets, and move them to and from MCAP, LeRobot v3 and PLY."""
 
 from __future__ import annotations
 
@@ -18,6 +18,26 @@ def _crop(values: list[float] | None) -> CropBox | None:
     if values is None:
         return None
     return CropBox(tuple(values[:3]), tuple(values[3:]))
+
+
+def _pose_file(path: str):
+    """A camera-to-base 4×4 from a dp3-calibrate file (eye-to-hand) or a JSON matrix."""
+    import numpy as np
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"--extrinsics {path}: cannot be read as JSON ({exc})") from None
+    if isinstance(doc, dict):
+        if "T_flange_camera" in doc:
+            raise DatasetError(f"--extrinsics {path} is an eye-in-hand calibration; the import needs a fixed camera's "
+                               f"camera-to-base pose")
+        doc = doc.get("T_base_camera", doc.get("extrinsics"))
+    T = np.asarray(doc, dtype=float) if doc is not None else np.zeros(0)
+    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise DatasetError(f"--extrinsics {path}: expected a 4x4 rigid transform (a list of 4 rows, or a "
+                           f"dp3-calibrate file), got shape {T.shape}")
+    return T
 
 
 def _print_info(d: dict) -> None:
@@ -97,6 +117,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control-hz", type=float)
     p.add_argument("--num-points", type=int)
     p.add_argument("--crop", nargs=6, type=float, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"))
+
+    p = sub.add_parser("export-lerobot", help="write the dataset as a LeRobotDataset v3.0 folder (depth, clouds)")
+    p.add_argument("dataset")
+    p.add_argument("out", help="the new folder (must not exist)")
+    p.add_argument("--crf", type=int, default=30, help="AV1 quality of the RGB videos (lower is better; LeRobot's "
+                                                       "default 30)")
+
+    p = sub.add_parser("import-lerobot", help="build a dataset from a LeRobotDataset v3.0 folder with depth")
+    p.add_argument("src", help="the LeRobotDataset folder (meta/info.json, data/, videos/)")
+    p.add_argument("out", help="the new DP3 dataset (must not exist)")
+    p.add_argument("--depth", action="append", default=[], metavar="FEATURE",
+                   help="a depth feature to back-project (repeatable; default: every feature named *depth*)")
+    p.add_argument("--intrinsics", action="append", nargs=4, type=float, default=[],
+                   metavar=("FX", "FY", "CX", "CY"), help="pinhole intrinsics (pixels), one per depth feature, "
+                                                          "when the metadata has none")
+    p.add_argument("--extrinsics", action="append", default=[], metavar="FILE",
+                   help="camera-to-base pose, one per depth feature: a dp3-calibrate file (eye-to-hand) or a JSON "
+                        "4x4 matrix")
+    p.add_argument("--depth-scale", type=float, help="metres per stored depth unit (e.g. 0.001 for millimetres)")
+    p.add_argument("--crop", nargs=6, type=float, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"))
+    p.add_argument("--num-points", type=int)
+    p.add_argument("--rgb", action="store_true", help="6-channel clouds coloured from the RGB videos")
 
     p = sub.add_parser("export-ply", help="write frames' clouds as PLY or PCD files (open3d)")
     p.add_argument("dataset")
@@ -200,6 +242,24 @@ def _run(args: argparse.Namespace, progress) -> int:
                     raise DatasetError("a ROS 2 bag needs a topic mapping: --topic FIELD=/topic ... or --mapping FILE")
                 mapping = TopicMap.from_pairs(args.topic, **opts)
             n = import_ros2(args.inputs, args.out, mapping)
+        print(f"wrote {args.out} with {n} episode(s)")
+        return 0
+    if args.verb == "export-lerobot":
+        from dp3_toolkit.dataset.lerobot import export_lerobot
+
+        n = export_lerobot(args.dataset, args.out, crf=args.crf, progress=progress)
+        print(f"wrote {args.out}: LeRobotDataset v3.0 with {n} episode(s)")
+        return 0
+    if args.verb == "import-lerobot":
+        from dp3_toolkit.dataset.lerobot import import_lerobot
+
+        notes: list[str] = []
+        n = import_lerobot(args.src, args.out, depth=args.depth, intrinsics=args.intrinsics,
+                           extrinsics=[_pose_file(f) for f in args.extrinsics], depth_scale=args.depth_scale,
+                           crop=_crop(args.crop), num_points=args.num_points, use_rgb=True if args.rgb else None,
+                           progress=progress, notes=notes)
+        for note in notes:
+            print(f"note: {note}")
         print(f"wrote {args.out} with {n} episode(s)")
         return 0
     if args.verb == "export-ply":

@@ -29,3 +29,7 @@ class InvalidCropError(DatasetError, ValueError):
 
 class InvalidPointCountError(DatasetError, ValueError):
     """A point count for farthest point sampling that is not a positive integer."""
+
+
+class LeRobotFormatError(DatasetError):
+    """A LeRobot folder that cannot be read (version, no depth, no camera model) or an export that is refused."""

@@ -6,7 +6,7 @@ Layout (zarr format 2 by default, Blosc zstd clevel 3 with byte shuffle, time ch
     data/state (T, Ds) float32              data/action (T, Da) float32      data/timestamp (T,) float64
     data/<extra> (T, ...)                   e.g. joint_pos, joint_vel
     meta/episode_ends (E,) int64            cumulative exclusive ends — the commit record
-    meta/seed, success, source, duration, start_time (E,)                   per-episode metadata
+    meta/seed, success, source, duration, start_time, instruction (E,)      per-episode metadata
     .zattrs                                 dataset metadata (schema, robot, task, camera, crop, layouts, versions)
 
 Commit protocol: an append writes the episode's frames past the committed end of every data array, then the
@@ -47,6 +47,7 @@ EPISODE_FIELDS: dict[str, str] = {
     "source": "<U16",
     "duration": "float64",
     "start_time": "float64",
+    "instruction": "<U256",
 }
 #: Metadata keys that must agree between a store and what is appended to it.
 COMPATIBILITY_KEYS = (
@@ -99,7 +100,8 @@ def _storage_options(path: str, options: dict | None) -> dict | None:
 
 @dataclass(frozen=True)
 class EpisodeInfo:
-    """Per-episode metadata. ``seed`` is −1 when unknown; ``duration`` is seconds of recorded time."""
+    """Per-episode metadata. ``seed`` is −1 when unknown; ``duration`` is seconds of recorded time; ``instruction``
+    is the task in words the operator was given ("" in stores older than the field)."""
 
     index: int
     start: int
@@ -109,6 +111,7 @@ class EpisodeInfo:
     source: str = ""
     duration: float = 0.0
     start_time: float = 0.0
+    instruction: str = ""
 
     @property
     def length(self) -> int:
@@ -243,8 +246,9 @@ class Dataset:
                 fields[name] = v.item() if hasattr(v, "item") else v
         if "success" in fields:
             fields["success"] = bool(fields["success"])
-        if "source" in fields:
-            fields["source"] = str(fields["source"])
+        for name in ("source", "instruction"):
+            if name in fields:
+                fields[name] = str(fields[name])
         return EpisodeInfo(index=i, start=start, end=int(self.episode_ends[i]), **fields)
 
     def episodes(self) -> list[EpisodeInfo]:
@@ -333,11 +337,19 @@ class DatasetWriter:
         root.create_group("data")
         meta = root.create_group("meta")
         meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype="int64", compressors=None, fill_value=0)
+        w = cls(root, p)
+        for name in EPISODE_FIELDS:
+            w._meta_arrays[name] = w._create_meta(name, 0)
+        return w
+
+    def _create_meta(self, name: str, n: int) -> zarr.Array:
         with warnings.catch_warnings():  # zarr 3 has no v3 spec for fixed-length strings yet; it stores them fine
             warnings.simplefilter("ignore")
-            for name, dtype in EPISODE_FIELDS.items():
-                meta.create_array(name, shape=(0,), chunks=(4096,), dtype=dtype, compressors=compressor(zarr_format))
-        return cls(root, p)
+            arr = self.meta.create_array(name, shape=(n,), chunks=(4096,), dtype=EPISODE_FIELDS[name],
+                                         compressors=compressor(self.zarr_format))
+        if n:
+            arr[:] = np.zeros((n,), dtype=EPISODE_FIELDS[name])
+        return arr
 
     @classmethod
     def append(
@@ -401,11 +413,16 @@ class DatasetWriter:
         source: str = "",
         start_time: float | None = None,
         duration: float | None = None,
+        instruction: str = "",
     ) -> int:
         """Append one episode (a dict of (T, ...) arrays, the same keys as the store) and commit it.
 
         Returns the new episode's index. Frames are validated first; nothing is written if they are invalid.
+        ``instruction`` (at most 256 characters) is the task in words, e.g. "put the red cube in the bowl".
         """
+        if len(str(instruction)) > 256:
+            raise InvalidEpisodeError(f"{self.path}: the instruction has {len(str(instruction))} characters; at most "
+                                      f"256 are stored, shorten it")
         frames = {k: np.asarray(v) for k, v in frames.items()}
         length = self._validate(frames)
         t0 = self.n_frames
@@ -429,8 +446,11 @@ class DatasetWriter:
             "source": str(source)[:16],
             "duration": float(duration if duration is not None else length / float(self.attrs.get("control_hz", 10))),
             "start_time": float(start_time if start_time is not None else time.time()),
+            "instruction": str(instruction),
         }
         for name, value in row.items():
+            if name not in self._meta_arrays:  # a field newer than the store: earlier episodes get its default
+                self._meta_arrays[name] = self._create_meta(name, e)
             arr = self._meta_arrays[name]
             arr.resize((e + 1,))
             arr[e] = value

@@ -174,7 +174,7 @@ def copy_episodes(
             frames = transform(frames)
         e = src.episode_info(i)
         writer.add_episode(frames, seed=e.seed, success=e.success, source=e.source, start_time=e.start_time,
-                           duration=e.duration)
+                           duration=e.duration, instruction=e.instruction)
 
 
 def _sibling(path: str, tag: str) -> str:
