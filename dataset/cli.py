@@ -49,6 +49,8 @@ def _print_info(d: dict) -> None:
     print()
     if d["success_rate"] is not None:
         print(f"  success rate: {100 * d['success_rate']:.1f} %   sources: {', '.join(d['sources']) or '-'}")
+    if d.get("instructions"):
+        print("  instructions: " + "; ".join(f'"{t}" ({n})' for t, n in d["instructions"].items()))
     iv = d.get("interventions")
     if iv is not None:
         print(f"  takeovers: {iv['takeovers']} in {iv['episodes_with_takeovers']} of {d['episodes']} episodes; "

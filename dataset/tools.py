@@ -56,6 +56,8 @@ def info(ds: Dataset) -> dict[str, Any]:
         if len(lengths) else None,
         "success_rate": float(np.mean(succ)) if succ else None,
         "sources": sorted({e.source for e in eps if e.source}),
+        "instructions": {t: sum(e.instruction == t for e in eps) for t in dict.fromkeys(e.instruction for e in eps)
+                         if t},
         "interventions": interventions.summary(ds),
         "partial_data_ignored": ds.has_partial,
         "arrays": {

@@ -60,8 +60,10 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float(10 * np.log10(255.0**2 / mse))
 
 
-def test_collect_stores_the_instruction_per_episode(store):
+def test_collect_stores_the_instruction_per_episode(store, capsys):
     assert [e.instruction for e in open_dataset(store).episodes()] == list(INSTRUCTIONS)
+    assert main(["info", str(store)]) == 0
+    assert f'instructions: "{INSTRUCTIONS[0]}" (1); "{INSTRUCTIONS[1]}" (1)' in capsys.readouterr().out
 
 
 @pytest.mark.slow
