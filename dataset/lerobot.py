@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -34,10 +34,10 @@ from dp3_toolkit.dataset.pointcloud import (
     CropBox,
     PointCloudConfig,
     PointCloudProcessor,
-    backproject,
     processing_from_attrs,
 )
 from dp3_toolkit.dataset.store import EPISODE_FIELDS, DatasetWriter, _jsonable, open_dataset
+from dp3_toolkit.dataset.tools import CloudCamera, Progress, _no_progress, depth_clouds
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -47,13 +47,6 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 DEFAULT_CRF = 30  # LeRobot's default AV1 quality
-
-Progress = Callable[[Iterable[Any], int, str], Iterable[Any]]
-
-
-def _no_progress(it: Iterable[Any], total: int, desc: str) -> Iterable[Any]:
-    return it
-
 
 def _need(module: str):
     import importlib
@@ -251,16 +244,13 @@ class _Stats:
 # ---- export ----------------------------------------------------------------------------------------------------
 
 
-def _prepare_out(out: str) -> Path:
+def _prepare_out(out: str, what: str) -> Path:
+    """``out`` as a path that does not exist yet (its parent made); refuses an existing one, which stays untouched."""
     o = Path(out)
     if o.exists():
-        raise LeRobotFormatError(f"{o} already exists; the export writes a new folder, choose another path")
+        raise LeRobotFormatError(f"{o} already exists; {what} writes a new one, choose another path")
     o.parent.mkdir(parents=True, exist_ok=True)
     return o
-
-
-def _finish(tmp: Path, out: Path) -> None:
-    os.replace(tmp, out)
 
 
 def export_lerobot(path: str | os.PathLike, out: str | os.PathLike, *, crf: int = DEFAULT_CRF,
@@ -268,7 +258,7 @@ def export_lerobot(path: str | os.PathLike, out: str | os.PathLike, *, crf: int 
     """Write the store at ``path`` as a LeRobotDataset v3.0 folder at ``out`` (which must not exist); returns the
     number of episodes. The folder is built beside ``out`` and renamed into place, so a failure leaves nothing."""
     ds = open_dataset(path)
-    o = _prepare_out(str(out))
+    o = _prepare_out(str(out), "the export")
     if not ds.n_episodes:
         raise LeRobotFormatError(f"{path}: the dataset has no episodes to export")
     attrs = dict(ds.attrs)
@@ -413,7 +403,7 @@ def export_lerobot(path: str | os.PathLike, out: str | os.PathLike, *, crf: int 
                 "data_path": DATA_PATH, "video_path": VIDEO_PATH if videos else None, "features": features,
                 "dp3": {"format": "dp3-toolkit", "attrs": _jsonable(attrs), "keys": {**key_of, **videos}}}
         (tmp / "meta/info.json").write_text(json.dumps(info, indent=2))
-        _finish(tmp, o)
+        os.replace(tmp, o)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -641,12 +631,11 @@ def import_lerobot(
     attrs.update({"num_points": cfg.num_points, "point_channels": cfg.channels,
                   "crop_box": cfg.crop.as_list() if cfg.crop else None, PROCESSING_KEY: cfg.to_record()})
 
-    o = Path(out)
-    if o.exists():
-        raise LeRobotFormatError(f"{o} already exists; the import writes a new dataset, choose another path")
-    o.parent.mkdir(parents=True, exist_ok=True)
+    o = _prepare_out(str(out), "the import")
     tmp = o.parent / f".{o.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
+    sources = [CloudCamera(key_of[n], img_of.get(videos.get(n, ""), ""), cam.intrinsics, cam.extrinsics,
+                           cam.T_flange_camera) for n, cam in zip(names, cams)]
     want = [*key_of, "episode_index", "timestamp"]
     try:
         writer = DatasetWriter.create(tmp, attrs)
@@ -674,9 +663,7 @@ def import_lerobot(
                         float(r[f"videos/{v}/from_timestamp"]), len(sel), fps)
                 if "timestamp" not in frames:
                     frames["timestamp"] = cols["timestamp"][sel].astype(np.float64)
-                frames["point_cloud"] = _clouds(frames, cams, [key_of[n] for n in names],
-                                                [img_of.get(videos.get(n, ""), "") for n in names], processor,
-                                                attrs.get("home_rotation"))
+                frames["point_cloud"] = depth_clouds(frames, sources, processor, attrs.get("home_rotation"))
                 meta = _episode_meta(r, frames, tasks)
                 writer.add_episode(frames, **meta)
                 next(bar, None)
@@ -687,26 +674,6 @@ def import_lerobot(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return len(episodes)
-
-
-def _clouds(frames: dict[str, np.ndarray], cams: list[DepthCamera], depth_keys: list[str], img_keys: list[str],
-            processor: PointCloudProcessor, home_rotation) -> np.ndarray:
-    """Each frame's cloud: every camera's valid depth pixels in the base frame, in camera order, processed once."""
-    from dp3_toolkit.dataset.tools import moving_camera_pose
-
-    use_rgb = processor.config.use_rgb
-    out = []
-    for t in range(len(frames[depth_keys[0]])):
-        pts, cols = [], []
-        for cam, dk, ik in zip(cams, depth_keys, img_keys):
-            T = cam.extrinsics if cam.extrinsics is not None else moving_camera_pose(
-                frames["state"][t], home_rotation, cam.T_flange_camera)
-            p, valid = backproject(frames[dk][t], cam.intrinsics, T)
-            pts.append(p[valid])
-            if use_rgb:
-                cols.append(frames[ik][t].reshape(-1, 3)[valid])
-        out.append(processor(np.concatenate(pts), np.concatenate(cols) if use_rgb else None))
-    return np.stack(out)
 
 
 def _episode_meta(row: Mapping[str, Any], frames: Mapping[str, np.ndarray], tasks: list[dict]) -> dict[str, Any]:
@@ -722,7 +689,3 @@ def _episode_meta(row: Mapping[str, Any], frames: Mapping[str, np.ndarray], task
             meta[f] = v
     meta.setdefault("source", "lerobot")
     return meta
-
-
-def is_lerobot_folder(path: str | os.PathLike) -> bool:
-    return (Path(path) / "meta" / "info.json").is_file()

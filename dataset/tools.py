@@ -9,7 +9,8 @@ from __future__ import annotations
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -300,6 +301,37 @@ def moving_camera_pose(state: np.ndarray, home_rotation, T_flange_camera) -> np.
     return tcp @ np.asarray(T_flange_camera, np.float64)
 
 
+@dataclass(frozen=True)
+class CloudCamera:
+    """One stored camera for regenerating clouds: its depth (and RGB) arrays, OpenCV intrinsics, and either a fixed
+    camera-to-base ``extrinsics`` or the eye-in-hand ``T_flange_camera`` placed per frame by the TCP."""
+
+    depth_key: str
+    img_key: str
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray | None = None
+    T_flange_camera: np.ndarray | None = None
+
+
+def depth_clouds(frames: Mapping[str, np.ndarray], cameras: Sequence[CloudCamera], processor: PointCloudProcessor,
+                 home_rotation=None) -> np.ndarray:
+    """Each frame's cloud from stored depth: every camera's valid pixels in the base frame, in camera order (with
+    their colours when the processor uses RGB), processed once — what recording computed."""
+    use_rgb = processor.config.use_rgb
+    out = []
+    for t in range(len(frames[cameras[0].depth_key])):
+        pts, cols = [], []
+        for cam in cameras:
+            T = cam.extrinsics if cam.extrinsics is not None else moving_camera_pose(
+                frames["state"][t], home_rotation, cam.T_flange_camera)
+            p, valid = backproject(frames[cam.depth_key][t], cam.intrinsics, T)
+            pts.append(p[valid])
+            if use_rgb:
+                cols.append(frames[cam.img_key][t].reshape(-1, 3)[valid])
+        out.append(processor(np.concatenate(pts), np.concatenate(cols) if use_rgb else None))
+    return np.stack(out)
+
+
 def reprocess(
     path: str | os.PathLike,
     out: str | os.PathLike,
@@ -330,17 +362,12 @@ def reprocess(
     n = num_points or int(ds.attrs.get("num_points") or ds.data["point_cloud"].shape[1])
     proc = PointCloudProcessor(PointCloudConfig(num_points=n, crop=crop, use_rgb=use_rgb, voxel_size=voxel_size,
                                                 outlier_neighbors=outlier_neighbors))
-    k = np.asarray(cam["intrinsics"])
-    ext = None if moving else np.asarray(cam["extrinsics"])
+    source = CloudCamera("depth", "img", np.asarray(cam["intrinsics"]),
+                         None if moving else np.asarray(cam["extrinsics"]),
+                         np.asarray(cam["T_flange_camera"]) if moving else None)
 
     def transform(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        clouds = []
-        for t, depth in enumerate(frames["depth"]):
-            pts, valid = backproject(depth, k, ext if ext is not None else moving_camera_pose(
-                frames["state"][t], ds.attrs["home_rotation"], cam["T_flange_camera"]))
-            colors = frames["img"][t].reshape(-1, 3)[valid] if use_rgb else None
-            clouds.append(proc(pts[valid], colors))
-        return {**frames, "point_cloud": np.stack(clouds)}
+        return {**frames, "point_cloud": depth_clouds(frames, [source], proc, ds.attrs.get("home_rotation"))}
 
     meta = {**ds.attrs, "camera": cam, "num_points": n, "point_channels": proc.config.channels,
             "crop_box": crop.as_list() if crop else None, PROCESSING_KEY: proc.config.to_record(),

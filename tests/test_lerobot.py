@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from dp3_toolkit.dataset.cli import main
+from dp3_toolkit.dataset.errors import InvalidEpisodeError
 from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig, PointCloudProcessor, backproject
 from dp3_toolkit.dataset.store import DatasetWriter, open_dataset
 
@@ -217,5 +218,5 @@ def test_instruction_appends_to_a_store_without_the_field(tmp_path):
     assert open_dataset(path).episode_info(0).instruction == ""
     DatasetWriter.append(path).add_episode(frames, instruction="stack the cups")
     assert [e.instruction for e in open_dataset(path).episodes()] == ["", "stack the cups"]
-    with pytest.raises(Exception, match="at most 256"):
+    with pytest.raises(InvalidEpisodeError, match="at most 256"):
         DatasetWriter.append(path).add_episode(frames, instruction="x" * 300)
