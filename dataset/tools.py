@@ -344,32 +344,38 @@ def reprocess(
     camera: dict[str, Any] | None = None,
     progress: Progress = _no_progress,
 ) -> int:
-    """Regenerate every frame's cloud from stored depth and camera metadata into a new store at ``out``; the new
-    processing settings are recorded in its ``point_cloud_processing`` attribute. ``camera`` replaces the stored
-    camera record (e.g. a new calibration's extrinsics) and is written to the new store."""
+    """Regenerate every frame's cloud from stored depth and camera metadata into a new store at ``out``: every
+    camera the recording fused, in the base frame, processed once; the new processing settings are recorded in its
+    ``point_cloud_processing`` attribute. ``camera`` replaces the (first) camera's record (e.g. a new calibration's
+    extrinsics) and is written to the new store."""
     p, o = str(path), str(out)
     ds = open_dataset(p)
     if Path(o).exists():
         raise DatasetError(f"{o} already exists; reprocess writes a new dataset, choose another output path")
-    cam = camera if camera is not None else (ds.attrs.get("camera") or {})
-    moving = "T_flange_camera" in cam and "home_rotation" in ds.attrs and "state" in ds.keys  # eye-in-hand
-    if "depth" not in ds.keys or "intrinsics" not in cam or not ("extrinsics" in cam or moving):
-        raise DatasetError(f"{p}: reprocessing needs data/depth and camera intrinsics/extrinsics in the metadata")
-    if use_rgb and "img" not in ds.keys:
-        raise DatasetError(f"{p}: --rgb needs data/img (record with RGB on)")
+    stored = list(ds.attrs.get("cameras") or [ds.attrs.get("camera") or {}])
+    records = [camera if camera is not None else stored[0], *stored[1:]]  # every camera the recording fused
+    sources = []
+    for i, cam in enumerate(records):
+        suffix = "" if i == 0 else f"_{cam.get('name')}"
+        moving = "T_flange_camera" in cam and "home_rotation" in ds.attrs and "state" in ds.keys  # eye-in-hand
+        if f"depth{suffix}" not in ds.keys or "intrinsics" not in cam or not ("extrinsics" in cam or moving):
+            raise DatasetError(f"{p}: reprocessing needs data/depth{suffix} and camera intrinsics/extrinsics in the "
+                               f"metadata")
+        if use_rgb and f"img{suffix}" not in ds.keys:
+            raise DatasetError(f"{p}: --rgb needs data/img{suffix} (record with RGB on)")
+        sources.append(CloudCamera(f"depth{suffix}", f"img{suffix}", np.asarray(cam["intrinsics"]),
+                                   None if moving else np.asarray(cam["extrinsics"]),
+                                   np.asarray(cam["T_flange_camera"]) if moving else None))
+    cam = records[0]
     old_crop = ds.attrs.get("crop_box")
     crop = crop or (CropBox(tuple(old_crop[0]), tuple(old_crop[1])) if old_crop else None)
     n = num_points or int(ds.attrs.get("num_points") or ds.data["point_cloud"].shape[1])
     proc = PointCloudProcessor(PointCloudConfig(num_points=n, crop=crop, use_rgb=use_rgb, voxel_size=voxel_size,
                                                 outlier_neighbors=outlier_neighbors))
-    source = CloudCamera("depth", "img", np.asarray(cam["intrinsics"]),
-                         None if moving else np.asarray(cam["extrinsics"]),
-                         np.asarray(cam["T_flange_camera"]) if moving else None)
-
     def transform(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return {**frames, "point_cloud": depth_clouds(frames, [source], proc, ds.attrs.get("home_rotation"))}
+        return {**frames, "point_cloud": depth_clouds(frames, sources, proc, ds.attrs.get("home_rotation"))}
 
-    meta = {**ds.attrs, "camera": cam, "num_points": n, "point_channels": proc.config.channels,
+    meta = {**ds.attrs, "camera": cam, **({"cameras": records} if "cameras" in ds.attrs else {}), "num_points": n, "point_channels": proc.config.channels,
             "crop_box": crop.as_list() if crop else None, PROCESSING_KEY: proc.config.to_record(),
             "reprocessed_from": p}
     def build(tmp: str) -> None:

@@ -123,6 +123,14 @@ def test_round_trip_gives_the_same_arrays(store, tmp_path):
     assert main(["validate", str(back)]) == 0
 
 
+def test_reprocess_fuses_every_recorded_camera(store, tmp_path):
+    """`dp3-dataset reprocess` with the recording's own settings gives back the stored two-camera clouds exactly."""
+    out = tmp_path / "re.zarr"
+    assert main(["reprocess", str(store), "-o", str(out)]) == 0
+    np.testing.assert_array_equal(open_dataset(out).data["point_cloud"][:], open_dataset(store).data["point_cloud"][:])
+    assert open_dataset(out).attrs["cameras"] == open_dataset(store).attrs["cameras"]
+
+
 def _native(store: Path, tmp_path: Path, rgb_only: bool = False) -> Path:
     """A dataset written by LeRobot's own writer: uint16 millimetre depth, an RGB video, no camera model."""
     ds = open_dataset(store)
