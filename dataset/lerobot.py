@@ -37,7 +37,7 @@ from dp3_toolkit.dataset.pointcloud import (
     processing_from_attrs,
 )
 from dp3_toolkit.dataset.store import EPISODE_FIELDS, DatasetWriter, _jsonable, open_dataset
-from dp3_toolkit.dataset.tools import CloudCamera, Progress, _no_progress, depth_clouds
+from dp3_toolkit.dataset.tools import CloudCamera, Progress, _no_progress, camera_arrays, depth_clouds
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -73,9 +73,7 @@ def _store_cameras(attrs: Mapping[str, Any], keys: Sequence[str]) -> list[_Camer
     records = list(attrs.get("cameras") or ([attrs["camera"]] if attrs.get("camera") else []))
     cams = []
     for i, rec in enumerate(records):
-        name = str(rec.get("name") or f"cam{i}")
-        suffix = "" if i == 0 else f"_{name}"
-        cams.append(_Camera(name, "depth" + suffix, "img" + suffix, dict(rec)))
+        cams.append(_Camera(str(rec.get("name") or f"cam{i}"), *camera_arrays(rec, i), dict(rec)))
     if not cams and "depth" in keys:
         cams.append(_Camera("cam0", "depth", "img", {}))
     return cams

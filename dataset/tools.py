@@ -313,6 +313,13 @@ class CloudCamera:
     T_flange_camera: np.ndarray | None = None
 
 
+def camera_arrays(record: Mapping[str, Any], index: int) -> tuple[str, str]:
+    """The data keys of a stored camera's depth and RGB: the record's ``depth_key`` (records older than it: ``depth``
+    for the first camera, ``depth_<name>`` for the others) and the matching ``img`` key."""
+    depth = str(record.get("depth_key") or ("depth" if index == 0 else f"depth_{record.get('name')}"))
+    return depth, "img" + depth[len("depth"):]
+
+
 def depth_clouds(frames: Mapping[str, np.ndarray], cameras: Sequence[CloudCamera], processor: PointCloudProcessor,
                  home_rotation=None) -> np.ndarray:
     """Each frame's cloud from stored depth: every camera's valid pixels in the base frame, in camera order (with
@@ -356,14 +363,14 @@ def reprocess(
     records = [camera if camera is not None else stored[0], *stored[1:]]  # every camera the recording fused
     sources = []
     for i, cam in enumerate(records):
-        suffix = "" if i == 0 else f"_{cam.get('name')}"
+        depth_key, img_key = camera_arrays(stored[i], i)
         moving = "T_flange_camera" in cam and "home_rotation" in ds.attrs and "state" in ds.keys  # eye-in-hand
-        if f"depth{suffix}" not in ds.keys or "intrinsics" not in cam or not ("extrinsics" in cam or moving):
-            raise DatasetError(f"{p}: reprocessing needs data/depth{suffix} and camera intrinsics/extrinsics in the "
+        if depth_key not in ds.keys or "intrinsics" not in cam or not ("extrinsics" in cam or moving):
+            raise DatasetError(f"{p}: reprocessing needs data/{depth_key} and camera intrinsics/extrinsics in the "
                                f"metadata")
-        if use_rgb and f"img{suffix}" not in ds.keys:
-            raise DatasetError(f"{p}: --rgb needs data/img{suffix} (record with RGB on)")
-        sources.append(CloudCamera(f"depth{suffix}", f"img{suffix}", np.asarray(cam["intrinsics"]),
+        if use_rgb and img_key not in ds.keys:
+            raise DatasetError(f"{p}: --rgb needs data/{img_key} (record with RGB on)")
+        sources.append(CloudCamera(depth_key, img_key, np.asarray(cam["intrinsics"]),
                                    None if moving else np.asarray(cam["extrinsics"]),
                                    np.asarray(cam["T_flange_camera"]) if moving else None))
     cam = records[0]
