@@ -622,8 +622,8 @@ def import_lerobot(
     records = [{"name": c, "intrinsics": cam.intrinsics.tolist(),
                 **({"extrinsics": cam.extrinsics.tolist()} if cam.extrinsics is not None else
                    {"T_flange_camera": cam.T_flange_camera.tolist()}),
-                "height": int(features[cam.feature]["shape"][0]), "width": int(features[cam.feature]["shape"][1])}
-               for c, cam in zip(cam_names, cams)]
+                "height": int(features[cam.feature]["shape"][0]), "width": int(features[cam.feature]["shape"][1]),
+                "depth_key": key_of[cam.feature]} for c, cam in zip(cam_names, cams)]
     if not attrs_in or intrinsics or extrinsics:
         attrs.update({"camera": records[0], "cameras": records})
     attrs.update({"num_points": cfg.num_points, "point_channels": cfg.channels,

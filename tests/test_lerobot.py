@@ -162,6 +162,7 @@ def test_import_of_a_dataset_written_by_lerobot(store, tmp_path):
                  "--crop", *map(str, [*lo, *hi]), "--num-points", "128"]) == 0
     got = open_dataset(out)
     assert got.n_episodes == 2 and got.attrs["robot"] == "so101" and got.attrs["control_hz"] == 10.0
+    assert [(c["name"], c["depth_key"]) for c in got.attrs["cameras"]] == [("wrist", "depth")]  # as recording writes
     assert [e.instruction for e in got.episodes()] == list(INSTRUCTIONS)
     src_d = ds.load(["state", "action", "depth", "img", "point_cloud"])
     np.testing.assert_array_equal(got.data["state"][:], src_d["state"])
