@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
 # Corrections against fresh demonstrations, in simulation, with the task's expert standing in for the operator.
-# Usage: SEED=s ROUNDS=r bash bench/corrections.sh [OUT_DIR] [task:robot ...]
+# Usage: SEED=s ROUNDS=r [RESUME=1] bash bench/corrections.sh [OUT_DIR] [task:robot ...]
 #
 # Per task: 10 scripted demos (the scenes bench/learning.sh records for this seed) → dp3-train → dp3-eval on the 20
-# unseen scenes 1000–1019 (the baseline). Then ROUNDS (default 1) rounds: dp3-deploy the latest policy on 10 new
+# unseen scenes 1000–1019 (the baseline). Then ROUNDS (default 1) rounds: dp3-deploy the latest policy on new
 # scenes with `--takeover expert` (the expert steps in when the TCP leaves its plan, stalls, or the task is unsolved
-# late) and record the corrected rollouts → dp3-train on the demos and every round's corrections with
-# --train-on human (HG-DAgger: only the operator's actions are learned) → dp3-eval on the same 20 scenes. The
+# late) until 10 rollouts needed it (`--until-corrected 10`, at most ROLLOUTS=60 rollouts: the operator watches the
+# policy and corrects where it fails; rollouts it solved alone cost no human frame) and record them → dp3-train on
+# the demos and every round's rollouts with --train-on human (HG-DAgger: only the operator's actions are learned)
+# → dp3-eval on the same 20 scenes. The
 # control: as many human frames as the rounds' takeovers hold, as fresh scripted demos (whole episodes from new
 # scenes, until their frames reach that count) → dp3-train on the 10 demos plus those → dp3-eval. One table row per
 # run: success, human frames beyond the 10 demos, and success gained per 100 human frames.
-# Extra dp3-train options: DP3_TRAIN_ARGS (e.g. "--steps 1500").
+# Extra dp3-train options: DP3_TRAIN_ARGS (e.g. "--steps 1500"). RESUME=1 keeps the stages OUT_DIR already holds
+# (a trained run with its evaluation, a recorded round) instead of starting the task again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-/tmp/dp3-corrections}"; shift || true
@@ -18,8 +21,10 @@ tasks=("$@"); ((${#tasks[@]})) || tasks=(lift:gripper drill:allegro)
 bin=.venv/bin
 seed=${SEED:-0}
 rounds=${ROUNDS:-1}
+rollouts=${ROLLOUTS:-60}
+have() { [[ -n "${RESUME:-}" && -e "$1" ]]; }  # a finished stage kept with RESUME=1
 evaluate() {  # run_dir → "k/20"
-  "$bin/dp3-eval" "$1/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$1/eval.json" >> "$1.log" 2>&1
+  have "$1/eval.json" || "$bin/dp3-eval" "$1/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$1/eval.json" >> "$1.log" 2>&1
   python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(f\"{r['successes']}/{r['episodes']}\")" "$1/eval.json"
 }
 frames() {  # dataset → frames by a human (all of a demo dataset, the takeovers of corrections)
@@ -31,30 +36,34 @@ print(int(human_frames(open_dataset(sys.argv[1])).sum()))" "$1"
 }
 for t in "${tasks[@]}"; do
   task=${t%%:*}; robot=${t##*:}; d="$out/$task-seed$seed"
-  rm -rf "$d"; mkdir -p "$d"
-  "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes 10 --num-points 512 \
-    --seed $((100000 * seed)) --out "$d/demos.zarr" --no-mcap > "$d/collect.log" 2>&1
+  [[ -n "${RESUME:-}" ]] || rm -rf "$d"
+  mkdir -p "$d"
+  have "$d/demos.zarr" || "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes 10 \
+    --num-points 512 --seed $((100000 * seed)) --out "$d/demos.zarr" --no-mcap > "$d/collect.log" 2>&1
   # shellcheck disable=SC2086
-  "$bin/dp3-train" "$d/demos.zarr" --out "$d/run0" --eval-episodes 0 --seed "$seed" ${DP3_TRAIN_ARGS:-} > "$d/run0.log" 2>&1
+  have "$d/run0/latest.pt" || "$bin/dp3-train" "$d/demos.zarr" --out "$d/run0" --eval-episodes 0 --seed "$seed" \
+    ${DP3_TRAIN_ARGS:-} > "$d/run0.log" 2>&1
   base=$(evaluate "$d/run0")
   echo "| $task | seed $seed | 10 demos | $base | 0 | – |"
   sets=("$d/demos.zarr")
   human=0
   for r in $(seq 1 "$rounds"); do
-    "$bin/dp3-deploy" "$d/run$((r - 1))/latest.pt" --robot sim --episodes 10 --seed $((100000 * seed + 50000 + 10 * r)) \
-      --takeover expert --record "$d/corrections$r.zarr" --no-browser < /dev/null > "$d/deploy$r.log" 2>&1
+    have "$d/corrections$r.zarr" || "$bin/dp3-deploy" "$d/run$((r - 1))/latest.pt" --robot sim \
+      --episodes "$rollouts" --until-corrected 10 --seed $((100000 * seed + 50000 + 1000 * r)) --takeover expert \
+      --record "$d/corrections$r.zarr" --no-browser < /dev/null > "$d/deploy$r.log" 2>&1
+    grep -a "^takeovers:" "$d/deploy$r.log" | sed "s/^/  round $r: /"
     sets+=("$d/corrections$r.zarr")
     human=$((human + $(frames "$d/corrections$r.zarr")))
     # shellcheck disable=SC2086
-    "$bin/dp3-train" "${sets[@]}" --train-on human --out "$d/run$r" --eval-episodes 0 --seed "$seed" \
-      ${DP3_TRAIN_ARGS:-} > "$d/run$r.log" 2>&1
+    have "$d/run$r/latest.pt" || "$bin/dp3-train" "${sets[@]}" --train-on human --out "$d/run$r" --eval-episodes 0 \
+      --seed "$seed" ${DP3_TRAIN_ARGS:-} > "$d/run$r.log" 2>&1
     ok=$(evaluate "$d/run$r")
     echo "| $task | seed $seed | 10 demos + $r round(s) of 10 corrected rollouts | $ok | $human | $(python3 -c "
 a, b = '$base'.split('/'), '$ok'.split('/'); print(f'{100 * (int(b[0]) - int(a[0])) / int(a[1]) / max($human, 1) * 100:+.1f} pp')") |"
   done
   # the control: the same number of human frames as fresh demonstrations (whole episodes, new scenes)
   n=1
-  while :; do
+  while ! have "$d/fresh/latest.pt"; do
     rm -rf "$d/fresh.zarr"
     "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes "$n" --num-points 512 \
       --seed $((100000 * seed + 300)) --scenes sequential --out "$d/fresh.zarr" --no-mcap > "$d/fresh-collect.log" 2>&1
@@ -62,8 +71,12 @@ a, b = '$base'.split('/'), '$ok'.split('/'); print(f'{100 * (int(b[0]) - int(a[0
     if ((got >= human)); then break; fi
     n=$((n + 1))
   done
+  got=$(frames "$d/fresh.zarr"); n=$("$bin/python" -c "
+import sys
+from dp3_toolkit.dataset.store import open_dataset
+print(open_dataset(sys.argv[1]).n_episodes)" "$d/fresh.zarr")
   # shellcheck disable=SC2086
-  "$bin/dp3-train" "$d/demos.zarr" "$d/fresh.zarr" --out "$d/fresh" --eval-episodes 0 --seed "$seed" \
+  have "$d/fresh/latest.pt" || "$bin/dp3-train" "$d/demos.zarr" "$d/fresh.zarr" --out "$d/fresh" --eval-episodes 0 --seed "$seed" \
     ${DP3_TRAIN_ARGS:-} > "$d/fresh.log" 2>&1
   ok=$(evaluate "$d/fresh")
   echo "| $task | seed $seed | 10 demos + $n fresh demos | $ok | $got | $(python3 -c "

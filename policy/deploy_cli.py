@@ -73,6 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--intervene-patience", type=int, default=3, metavar="N", help="... for N steps (default 3)")
     tk.add_argument("--intervene-stall", type=float, default=0.9, metavar="F",
                     help="expert: also step in when the task is not solved after F of the steps (default 0.9)")
+    tk.add_argument("--until-corrected", type=int, metavar="N",
+                    help="stop once N rollouts needed the operator (a round of N corrections); --episodes is then "
+                         "the most rollouts to run. Rollouts the policy solved alone are recorded too (policy "
+                         "frames only, which --train-on human skips)")
     return ap
 
 
@@ -99,6 +103,9 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    if args.until_corrected is not None and (args.until_corrected <= 0 or not args.takeover):
+        raise ValueError("--until-corrected N needs a positive N and --takeover (who corrects the rollouts)"
+                         if args.takeover else "--until-corrected counts corrected rollouts: give --takeover too")
     from dp3_toolkit.dataset.store import dataset_exists, is_url
 
     if args.record and (dataset_exists(args.record) if is_url(args.record) else Path(args.record).exists()):
@@ -214,6 +221,9 @@ def _run(args: argparse.Namespace) -> int:
                   f"{t.get('jitter_ms', 0):.1f} ms"
                   + (f"; {out.takeovers} takeover(s), {out.human_steps} operator steps" if operator is not None else ""),
                   flush=True)
+            if args.until_corrected and sum(r["takeovers"] > 0 for r in results) >= args.until_corrected:
+                print(f"{args.until_corrected} corrected rollouts after {len(results)} rollouts", flush=True)
+                break
     finally:
         stack.close()
         try:
@@ -239,6 +249,10 @@ def _run(args: argparse.Namespace) -> int:
         print(f"takeovers: {sum(r['takeovers'] for r in results)} in "
               f"{sum(r['takeovers'] > 0 for r in results)} of {len(results)} rollouts; "
               f"{sum(r['human_steps'] for r in results)} operator steps of {sum(r['steps'] for r in results)}")
+        corrected = sum(r["takeovers"] > 0 for r in results)
+        if args.until_corrected and corrected < args.until_corrected:
+            print(f"only {corrected} of the {args.until_corrected} corrected rollouts asked for in {len(results)} "
+                  f"rollouts (--episodes); the policy solved the rest alone", flush=True)
     if args.record:
         _write_record(args, policy, task, episodes, results)
         print(f"recorded {len(episodes)} rollouts in {args.record} (dp3-view {args.record})")

@@ -106,13 +106,16 @@ def test_keyboard_takeover_and_hand_back_restart_the_policy_history(lift_run):
 
 @pytest.fixture(scope="module")
 def corrections(lift_run, tmp_path_factory):
-    """Two corrected rollouts recorded by dp3-deploy with the expert standing in for the operator."""
+    """Two corrected rollouts recorded by dp3-deploy with the expert standing in for the operator: a round of
+    --until-corrected 2 out of at most 4 rollouts, which stops once two needed the operator."""
     out = tmp_path_factory.mktemp("corr") / "corrections.zarr"
-    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--episodes", "2", "--seed",
+    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--episodes", "4", "--seed",
                         "1000", "--takeover", "expert", "--intervene-stall", "0.5", "--record", str(out),
-                        "--no-browser"], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+                        "--until-corrected", "2", "--no-browser"], capture_output=True, text=True, timeout=300,
+                       stdin=subprocess.DEVNULL)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "the operator takes over" in r.stdout and "takeovers: 2 in 2 of 2 rollouts" in r.stdout, r.stdout
+    assert "2 corrected rollouts after 2 rollouts" in r.stdout, r.stdout
     return out
 
 
@@ -198,6 +201,18 @@ def test_refusals(lift_run, lift_demos, corrections, tmp_path):
                         "--eval-episodes", "0"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and "another layout" in r.stderr and "state_names" in r.stderr
     assert not (tmp_path / "y" / "latest.pt").exists()
+    # a round asks for more corrections than the rollouts give: said, and what there is is recorded
+    short = tmp_path / "short.zarr"
+    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--episodes", "1", "--seed",
+                        "1000", "--max-steps", "20", "--takeover", "expert", "--intervene-stall", "0.5",
+                        "--until-corrected", "2", "--record", str(short), "--no-browser"], capture_output=True,
+                       text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert r.returncode == 0 and "only 1 of the 2 corrected rollouts asked for in 1 rollouts" in r.stdout, r.stdout
+    assert open_dataset(short).n_episodes == 1
+    # counting corrections needs someone who corrects
+    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--until-corrected", "2", "--no-browser"],
+                       capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert r.returncode == 1 and "give --takeover too" in r.stderr and r.stderr.count("error:") == 1, r.stderr
     # the expert reads the task in this process: not beside the real-time robot process
     r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--realtime", "--takeover",
                         "expert", "--no-browser"], capture_output=True, text=True, timeout=120,
