@@ -175,6 +175,50 @@ def test_simulated_camera_source_gives_the_tasks_own_cloud():
     task.close()
 
 
+@pytest.mark.parametrize("pose", ["tilted", "axis-aligned"])
+def test_the_crop_prefilter_keeps_exactly_the_points_of_a_full_back_projection(pose):
+    """`frame_cloud` tests each pixel against the crop box before back-projecting it exactly (float32, 1 mm wide of
+    the box): the cloud is that of back-projecting every pixel and cropping — with depths on the box's faces, rays
+    parallel to its slabs (a camera looking straight down) and pixels with no return."""
+    from dp3_toolkit.collect.hardware.camera_source import frame_points
+    from dp3_toolkit.dataset.pointcloud import CropBox
+
+    rng = np.random.default_rng(3)
+    h, w = 60, 80
+    K = np.array([[70.0, 0, 40.0], [0, 70.0, 30.0], [0, 0, 1]])  # the centre pixel's ray is the optical axis
+    T = np.eye(4)
+    if pose == "tilted":
+        eye, target = np.array([0.7, -0.5, 0.8]), np.array([0.05, 0.0, 0.1])
+        fwd = (target - eye) / np.linalg.norm(target - eye)
+        right = np.cross(fwd, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        T[:3, :3] = np.stack([right, np.cross(fwd, right), fwd], axis=1)  # OpenCV axes: x right, y down, z ahead
+        T[:3, 3] = eye
+        crop = CropBox((-0.2, -0.3, -0.05), (0.3, 0.25, 0.4))
+    else:  # looking straight down from 1 m: world x = camera x, world y = −camera y
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = [0.0, 0.0, 1.0]
+        crop = CropBox((-0.1, -0.12, 0.2), (0.15, 0.1, 0.6))
+    n = h * w  # as many points as pixels: FPS keeps every cropped point, in order, so any one missing shows
+    proc = PointCloudProcessor(PointCloudConfig(num_points=n, crop=crop))
+    full = PointCloudProcessor(PointCloudConfig(num_points=n))
+    sampled = PointCloudProcessor(PointCloudConfig(num_points=256, crop=crop))
+    base = rng.uniform(0.2, 1.4, (h, w)).astype(np.float32)
+    for i in range(4):
+        depth = base + np.float32(0.03 * i)
+        depth[rng.random((h, w)) < 0.05] = 0.0  # no return
+        if pose == "axis-aligned":  # depths landing exactly on the box's top and bottom faces (z = 1 - depth)
+            depth[::7, ::5] = np.float32(1.0 - 0.6)
+            depth[3::7, ::5] = np.float32(1.0 - 0.2)
+        frame = CameraFrame(depth, K, float(i))
+        points, _ = frame_points(frame, T)
+        expected = full(points[crop.mask(points)])
+        got = frame_cloud(frame, proc, T)
+        np.testing.assert_array_equal(got, expected)
+        assert 100 < (np.abs(got).sum(axis=1) > 0).sum() == int(crop.mask(points).sum())
+        np.testing.assert_array_equal(frame_cloud(frame, sampled, T), sampled(points[crop.mask(points)]))
+
+
 def test_mcap_recording_as_a_source(tmp_path):
     from test_mcap import _sim_bag
 
