@@ -23,7 +23,8 @@ import numpy as np
 
 from dp3_toolkit.collect.sim.camera import CameraConfig
 from dp3_toolkit.collect.hardware.camera_rig import MAX_SKEW, CameraRig
-from dp3_toolkit.collect.hardware.camera_source import CameraFrame, CameraSource, camera_metadata, frame_points, merge_points
+from dp3_toolkit.collect.hardware.camera_source import (CameraFrame, CameraSource, camera_metadata, cameras_metadata,
+                                                        frame_points, merge_points)
 from dp3_toolkit.collect.errors import CameraSourceError, WorkcellError
 from dp3_toolkit.collect.hardware.robot_io.base import RobotIOError, RobotState
 from dp3_toolkit.collect.hardware.robot_io.safety import SafeRobot
@@ -268,13 +269,7 @@ class RobotTask:
         }
 
     def _cameras_metadata(self) -> list[dict[str, Any]]:
-        out = []
-        for i, (cam, spec, cal, path) in enumerate(zip(self.cameras, self._specs, self._cals, self._cal_paths)):
-            meta = camera_metadata(cam, spec, cal, path)
-            meta["device"], meta["name"] = meta.get("name"), self.camera_names[i]
-            meta["depth_key"] = "depth" if i == 0 else f"depth_{self.camera_names[i]}"
-            out.append(meta)
-        return out
+        return cameras_metadata(self.cameras, self._specs, self.camera_names, self._cals, self._cal_paths)
 
     def close(self) -> None:
         try:

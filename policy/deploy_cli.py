@@ -34,9 +34,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="dp3-deploy", description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint")
     ap.add_argument("--robot", default="sim", help="sim (the checkpoint's simulated task), franka:HOST, xarm:IP, ur:IP")
-    ap.add_argument("--camera", default="sim",
-                    help="sim (the task camera; only with --robot sim), realsense[:SERIAL], realsense-file:PATH")
-    ap.add_argument("--calibration", help="dp3-calibrate file for a real camera")
+    ap.add_argument("--camera", action="append", metavar="CAMERA",
+                    help="sim (the task's cameras; only with --robot sim; the default), realsense[:SERIAL], "
+                         "realsense-file:PATH, mcap:PATH; repeat it for a policy trained on several fused cameras, "
+                         "in the training data's order")
+    ap.add_argument("--calibration", action="append", metavar="FILE",
+                    help="dp3-calibrate file for a real camera; one per real --camera, in the same order")
+    ap.add_argument("--max-camera-skew", type=float, default=0.05, metavar="S",
+                    help="several real cameras: the most their matched frames may be apart, seconds (default 0.05)")
     ap.add_argument("--episodes", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0, help="first scene seed (sim) and policy noise seed")
     ap.add_argument("--max-steps", type=int, help="control steps per rollout (default: the task's limit, or 300)")
@@ -103,6 +108,14 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    args.cameras, args.calibrations = args.camera or ["sim"], args.calibration or []
+    if "sim" in args.cameras and len(args.cameras) > 1:
+        raise ValueError(f"--camera {' --camera '.join(args.cameras)}: 'sim' renders every camera the policy was "
+                         f"trained on by itself; give it once, or only real cameras")
+    if len(args.calibrations) > max(1, len(args.cameras)) or (args.cameras == ["sim"] and args.calibrations):
+        raise ValueError(f"{len(args.calibrations)} --calibration file(s) for --camera {' --camera '.join(args.cameras)}"
+                         f": one per real camera, in the same order (the simulated cameras need none)")
+    args.camera, args.calibration = args.cameras[0], (args.calibrations[0] if args.calibrations else None)
     if args.until_corrected is not None and (args.until_corrected <= 0 or not args.takeover):
         raise ValueError("--until-corrected N needs a positive N and --takeover (who corrects the rollouts)"
                          if args.takeover else "--until-corrected counts corrected rollouts: give --takeover too")
@@ -126,13 +139,14 @@ def _run(args: argparse.Namespace) -> int:
     task = None
     done = None
     if sim:
-        task = make_eval_task(meta)
-        check_task(policy, task)
+        rendered = args.camera == "sim"  # else real cameras watch the simulated arm (a dry run of a real set-up)
+        task = make_eval_task(meta, render=rendered)
+        check_task(policy, task, cameras=rendered)
         if args.realtime:
             from dp3_toolkit.collect.sim.sim_process import ProcessSimRobot
             from dp3_toolkit.policy.evaluate import eval_task_spec
 
-            name, robot_name, cfg = eval_task_spec(meta)
+            name, robot_name, cfg = eval_task_spec(meta, render=rendered)
             robot = ProcessSimRobot(robot_name, name, cfg, seed=args.seed)
             done = robot.is_success
         else:
@@ -156,7 +170,7 @@ def _run(args: argparse.Namespace) -> int:
         robot = SafeRobot(open_robot(args.robot), SafetyLimits(workspace=box, max_tcp_speed=args.max_speed,
                                                                period=1.0 / hz))
         robot.start_watchdog()
-    camera, extrinsics = _camera(args, robot, policy, sim)
+    camera, extrinsics, camera_meta = _camera(args, robot, policy, sim)
     tick = robot.tick if isinstance(robot, SimRobot) else None
     operator = _operator(args, robot, task, sim) if args.takeover else None
     runner = RobotRunner(policy, robot, camera, home, extrinsics=extrinsics, tick=tick, operator=operator)
@@ -238,7 +252,7 @@ def _run(args: argparse.Namespace) -> int:
             view.close()
     if interrupted is not None:
         if args.record and episodes:
-            _write_record(args, policy, task, episodes, results)
+            _write_record(args, policy, task, episodes, results, camera_meta)
             print(f"recorded {len(episodes)} rollouts in {args.record}"
                   + (" (the last one cut short)" if args.keep_partial else ""), flush=True)
         raise interrupted
@@ -254,7 +268,7 @@ def _run(args: argparse.Namespace) -> int:
             print(f"only {corrected} of the {args.until_corrected} corrected rollouts asked for in {len(results)} "
                   f"rollouts (--episodes); the policy solved the rest alone", flush=True)
     if args.record:
-        _write_record(args, policy, task, episodes, results)
+        _write_record(args, policy, task, episodes, results, camera_meta)
         print(f"recorded {len(episodes)} rollouts in {args.record} (dp3-view {args.record})")
     if args.json:
         Path(args.json).write_text(json.dumps({"checkpoint": args.checkpoint, "robot": args.robot,
@@ -276,43 +290,86 @@ def _operator(args, robot, task, sim: bool):
 
 
 def _camera(args, robot, policy, sim: bool):
-    """The camera source and how its frames are placed in the base frame; refuses what training did not see."""
+    """The camera source (a `CameraRig` for several), how its frames are placed in the base frame, and the real
+    cameras' description for a recording (None: the simulated task's); refuses what training did not see."""
+    from dp3_toolkit.collect.hardware.camera_rig import CameraRig
+    from dp3_toolkit.policy.errors import DeploymentError
+
+    fused = policy.meta.get("cameras") or []
+    if args.camera == "sim":
+        if not sim:
+            raise DeploymentError("--camera sim renders the simulated task; a real robot needs a real camera")
+        if len(fused) > 1:
+            from dp3_toolkit.collect.sim import SimRobot
+
+            if not isinstance(robot, SimRobot):
+                raise DeploymentError(f"the policy was trained on the fused clouds of the workcell's cameras "
+                                      f"{', '.join(c['name'] for c in fused)}: render them in this process (--robot "
+                                      f"sim without --realtime)")
+            names = [c["name"] for c in fused]
+            return CameraRig([robot.camera(n) for n in names], names), None, None
+        return robot.camera(), None, None
+    want = fused if len(fused) > 1 else [policy.meta.get("camera") or {}]
+    specs, cals = args.cameras, args.calibrations
+    if len(specs) != len(want):
+        trained = ", ".join(f"{c.get('name')} {c.get('device') or ''}".strip() for c in want)
+        raise DeploymentError(f"the policy was trained on the fused clouds of {len(want)} camera(s) ({trained}); "
+                              f"--camera was given {len(specs)} time(s): give each camera, in that order, with its "
+                              f"--calibration")
+    if len(cals) != len(specs):
+        raise DeploymentError((f"--camera {specs[0]} needs --calibration FILE (dp3-calibrate)" if len(specs) == 1 else
+                               f"--camera {' --camera '.join(specs)} needs {len(specs)} --calibration files "
+                               f"(dp3-calibrate), one per camera in the same order")
+                              + ": without it the cloud is not in the robot's base frame")
+    opened: list = []
+    try:
+        for spec, path, trained in zip(specs, cals, want):
+            opened.append(_real_camera(spec, path, trained))
+        sources = [o[0] for o in opened]
+        from dp3_toolkit.collect.hardware.camera_source import camera_metadata, cameras_metadata
+
+        if len(sources) == 1:
+            meta = {"camera": camera_metadata(sources[0], specs[0], opened[0][2], cals[0])}
+            return sources[0], opened[0][1], meta
+        names = [c["name"] for c in fused]
+        metas = cameras_metadata(sources, specs, names, [o[2] for o in opened], cals)
+        devices, trained_devices = [m["device"] for m in metas], [c.get("device") for c in fused]
+        if sorted(map(str, devices)) == sorted(map(str, trained_devices)) and devices != trained_devices:
+            raise DeploymentError(f"the cameras are given in another order than the training data's: --camera "
+                                  f"{' --camera '.join(specs)} is {', '.join(devices)}, the training data fused "
+                                  f"{', '.join(trained_devices)} (the fused cloud depends on the order): give the "
+                                  f"--camera and --calibration options in that order")
+        rig = CameraRig(sources, names, args.max_camera_skew)
+        return rig, [o[1] for o in opened], {"camera": metas[0], "cameras": metas}
+    except BaseException:
+        for o in opened:
+            o[0].close()
+        raise
+
+
+def _real_camera(spec: str, path: str, trained: dict):
+    """A real camera opened with its calibration, refused when its stream is not the one training saw."""
     from dp3_toolkit.collect.hardware.calibration import Calibration
     from dp3_toolkit.collect.hardware.cameras import open_camera
     from dp3_toolkit.policy.errors import DeploymentError
 
-    fused = [c["name"] for c in policy.meta.get("cameras") or []]
-    if len(fused) > 1:
-        from dp3_toolkit.collect.hardware.camera_rig import CameraRig
-        from dp3_toolkit.collect.sim import SimRobot
-
-        if not isinstance(robot, SimRobot) or args.camera != "sim":
-            raise DeploymentError(f"the policy was trained on the fused clouds of cameras {', '.join(fused)}: deploy "
-                                  f"it on the in-process workcell (--robot sim without --realtime), which renders "
-                                  f"and fuses the same cameras; several real cameras are not available yet")
-        return CameraRig([robot.camera(n) for n in fused], fused), None
-    if args.camera == "sim":
-        if not sim:
-            raise DeploymentError("--camera sim renders the simulated task; a real robot needs a real camera")
-        return robot.camera(), None
-    if not args.calibration:
-        raise DeploymentError(f"--camera {args.camera} needs --calibration FILE (dp3-calibrate): without it the "
-                              f"cloud is not in the robot's base frame")
-    cal = Calibration.load(args.calibration)
-    cam = open_camera(args.camera, cal.camera_to_base() if cal.setup == "eye_to_hand" else None)
+    cal = Calibration.load(path)
+    cam = open_camera(spec, cal.camera_to_base() if cal.setup == "eye_to_hand" else None)
     first = cam.peek()
-    want = (policy.meta.get("camera") or {}).get("intrinsics")
+    want = trained.get("intrinsics")
     if first is None:
-        raise DeploymentError(f"camera {args.camera} delivered no frame")
+        cam.close()
+        raise DeploymentError(f"camera {spec} delivered no frame")
     if want is not None and not np.allclose(first.intrinsics, np.asarray(want), rtol=0.01, atol=0.5):
         cam.close()
-        raise DeploymentError(f"camera {args.camera}'s intrinsics {np.round(first.intrinsics, 1).tolist()} differ "
-                              f"from the training data's {np.round(np.asarray(want), 1).tolist()}: use the camera, "
+        raise DeploymentError(f"camera {spec}'s intrinsics {np.round(first.intrinsics, 1).tolist()} differ "
+                              f"from the training data's {np.round(np.asarray(want), 1).tolist()}"
+                              f"{' (' + trained['name'] + ')' if trained.get('name') else ''}: use the camera, "
                               f"resolution and alignment the demonstrations were recorded with")
-    return cam, (lambda state, frame: cal.camera_to_base(state.tcp_matrix))
+    return cam, (lambda state, frame: cal.camera_to_base(state.tcp_matrix)), cal
 
 
-def _write_record(args, policy, task, episodes, results) -> None:
+def _write_record(args, policy, task, episodes, results, camera_meta: dict | None = None) -> None:
     from dp3_toolkit.collect.recording import dataset_metadata
     from dp3_toolkit.dataset.store import DatasetWriter
 
@@ -321,6 +378,9 @@ def _write_record(args, policy, task, episodes, results) -> None:
                                         "home_rotation", "joint_names")}
     from dp3_toolkit.dataset.pointcloud import PROCESSING_KEY
 
+    if camera_meta is not None:  # the real cameras that watched the rollouts, not the simulated task's
+        base.pop("cameras", None)
+        base.update(camera_meta)
     base.setdefault(PROCESSING_KEY, policy.meta.get(PROCESSING_KEY))
     base.setdefault("num_points", policy.config.num_points)
     base.setdefault("point_channels", 3)

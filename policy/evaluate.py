@@ -36,14 +36,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def make_eval_task(meta: dict[str, Any], render_rgb: bool = False):
-    """The dataset's task with its camera, control rate, action mode and point-cloud processing."""
+def make_eval_task(meta: dict[str, Any], render_rgb: bool = False, render: bool = True):
+    """The dataset's task with its camera, control rate, action mode and point-cloud processing. ``render=False``:
+    the scene and the arm without the workcell's cameras (real cameras watch it, as in a dry run of a real-camera
+    policy on the simulated arm)."""
     from dp3_toolkit import collect
 
-    return collect.make_task(*eval_task_spec(meta, render_rgb))
+    return collect.make_task(*eval_task_spec(meta, render_rgb, render))
 
 
-def eval_task_spec(meta: dict[str, Any], render_rgb: bool = False):
+def eval_task_spec(meta: dict[str, Any], render_rgb: bool = False, render: bool = True):
     """(task name, robot, `TaskConfig`) of the dataset's task — what `make_eval_task` builds, in picklable form."""
     from dp3_toolkit import collect
     from dp3_toolkit.collect.sim.camera import CameraConfig
@@ -58,20 +60,22 @@ def eval_task_spec(meta: dict[str, Any], render_rgb: bool = False):
         raise DeploymentError("the checkpoint records no point-cloud processing; retrain it on a dataset recorded "
                               "by dp3-collect")
     proc = PointCloudConfig.from_record(record)
-    cam = meta.get("camera") or {}
+    cam = (meta.get("camera") or {}) if render else {}
     cfg = collect.TaskConfig(
         control_hz=float(meta.get("control_hz") or 10.0),
         camera=CameraConfig(int(cam.get("width", 84)), int(cam.get("height", 84)), rgb=render_rgb or proc.use_rgb),
         num_points=proc.num_points, crop=proc.crop, use_rgb_cloud=proc.use_rgb, voxel_size=proc.voxel_size,
         outlier_neighbors=proc.outlier_neighbors, outlier_std=proc.outlier_std, fps=proc.fps,
         action_mode=meta.get("action_mode") or "absolute",
-        cameras=tuple(c["name"] for c in meta.get("cameras") or []) or ("front",),
+        cameras=tuple(c["name"] for c in meta.get("cameras") or []) if render and meta.get("cameras") else ("front",),
+        render=render,
     )
     return task_name, robot, cfg
 
 
-def check_task(policy: Policy, task) -> None:
-    """Refuse a task that would feed the policy something other than its training data's stream."""
+def check_task(policy: Policy, task, cameras: bool = True) -> None:
+    """Refuse a task that would feed the policy something other than its training data's stream (``cameras=False``:
+    real cameras watch the task; they are checked where they are opened)."""
     where = f"task {task.name!r} ({task.robot.name})"
     policy.check_layout(task.state_names, task.action_names, where=where)
     if task.config.action_mode != (policy.meta.get("action_mode") or "absolute"):
@@ -80,6 +84,8 @@ def check_task(policy: Policy, task) -> None:
     have, want = task.pointcloud.config.to_record(), policy.meta.get(PROCESSING_KEY)
     if want and have != want:
         raise DeploymentError(f"{where} processes clouds as {have}; the training data was processed as {want}")
+    if not cameras:
+        return
     want_cams = [c["name"] for c in policy.meta.get("cameras") or []] or None
     have_cams = [c.camera_name for c in getattr(task, "cameras", [])]
     if want_cams and have_cams != want_cams:

@@ -76,11 +76,17 @@ class RolloutInterrupted(DeploymentError):
         self.partial = partial
 
 
+#: A frame's camera-to-base transform from the robot's state at that frame (eye-in-hand: through the TCP pose).
+Extrinsics = Callable[[RobotState, object], np.ndarray]
+
+
 class RobotRunner:
-    """``extrinsics(state, frame)`` gives the camera-to-base transform of a frame (None: the frame's own)."""
+    """``extrinsics(state, frame)`` gives the camera-to-base transform of a frame (None: the frame's own); with a
+    `CameraRig`, a list of them, one per camera in the rig's order (each camera placed by its own calibration)."""
 
     def __init__(self, policy: Policy, robot: RobotInterface, camera: CameraSource | CameraRig,
-                 home_rotation: np.ndarray, extrinsics: Callable[[RobotState, object], np.ndarray] | None = None,
+                 home_rotation: np.ndarray,
+                 extrinsics: Extrinsics | list[Extrinsics | None] | None = None,
                  tick: Callable[[], None] | None = None, operator: Any = None) -> None:
         self.policy, self.robot, self.camera = policy, robot, camera
         self.operator = operator  # a collect.takeover.Operator, or None (the policy drives throughout)
@@ -171,8 +177,9 @@ class RobotRunner:
                     limit = step + max_steps
             human = self.driver == "human"
             use_rgb = p.processing is not None and p.processing.use_rgb
-            parts = [frame_points(f, self.extrinsics(state, f) if self.extrinsics is not None else f.extrinsics,
-                                  use_rgb) for f in shots]
+            poses = self.extrinsics if isinstance(self.extrinsics, list) else [self.extrinsics] * len(shots)
+            parts = [frame_points(f, ext(state, f) if ext is not None else f.extrinsics, use_rgb)
+                     for f, ext in zip(shots, poses, strict=True)]
             points, colors = merge_points(parts)
             obs = {"points": points, "colors": colors, "agent_pos": self.agent_pos(state)}
             p.observe(obs)

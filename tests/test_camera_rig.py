@@ -218,3 +218,80 @@ def test_two_real_camera_recordings_fused_through_the_robot_interface(tmp_path):
                         f"realsense-file:{recs[1]}", "--calibration", str(cals[0]), "--out", str(out)],
                        capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 1 and "2 real cameras need 2 --calibration files" in r.stderr and not out.exists()
+
+
+def test_a_policy_trained_on_two_real_cameras_is_deployed_with_both(tmp_path, capsys):
+    """Two RealSense recordings (two serials), each placed by its own calibration: a demonstration recorded from a
+    SpaceMouse stream through the robot interface, a policy trained on it, and dp3-deploy with both cameras again —
+    each frame's cloud is both cameras' points processed once, both depths and the skew are recorded with the
+    cameras that watched; one camera, a missing calibration or the cameras swapped are refused."""
+    from device_helpers import COMPACT, button_report, device_to_raw, spacemouse_reports
+    from dp3_toolkit.collect.hardware.calibration import Calibration
+    from dp3_toolkit.collect.hardware.cameras import open_camera
+    from dp3_toolkit.collect.hardware.device_stream import write_stream
+    from dp3_toolkit.collect.hardware.realsense import StreamIntrinsics
+    from dp3_toolkit.dataset.pointcloud import PointCloudProcessor, processing_from_attrs
+    from dp3_toolkit.dataset.store import open_dataset
+    from test_collect_camera import COLOR, calibration, camera_to_base, make_recording
+
+    serials, poses, recs, cals = ["111111111111", "222222222222"], [camera_to_base(), camera_to_base()], [], []
+    poses[1][:3, 3] += [0.0, 0.25, 0.05]
+    for i in range(2):
+        (tmp_path / str(i)).mkdir()
+        recs.append(make_recording(tmp_path / str(i), 130, serial=serials[i]))
+        path = calibration(tmp_path / str(i), StreamIntrinsics.from_rs(COLOR).K)
+        cal = Calibration.load(path)
+        cal.T = poses[i]
+        cals.append(str(cal.save(path)))
+    cams = [a for r, c in zip(recs, cals) for a in ("--camera", f"realsense-file:{r}")]
+    calib = [a for c in cals for a in ("--calibration", c)]
+    entries: list = [(0.0, button_report({"right"})), (0.05, button_report(set()))]  # start
+    for k in range(120):
+        entries += [(0.2 + 0.01 * k, r) for r in spacemouse_reports(device_to_raw([0, 0.5, 0, 0, 0, 0]))]
+    entries += [(1.5, r) for r in spacemouse_reports(np.zeros(6))]
+    entries += [(2.0, button_report({"right"})), (2.05, button_report(set()))]  # save
+    stream = write_stream(tmp_path / "demo.jsonl", COMPACT, entries)
+    demo = tmp_path / "demo.zarr"
+    r = subprocess.run([str(BIN / "dp3-collect"), "--robot", "sim:gripper", "--source", "spacemouse", "--device",
+                        f"file:{stream}", *cams, *calib, "--num-points", "128", "--keep-failures", "--no-browser",
+                        "--no-mcap", "--out", str(demo)], capture_output=True, text=True, timeout=300,
+                       stdin=subprocess.DEVNULL)
+    assert r.returncode == 0, r.stdout + r.stderr
+    ds = open_dataset(demo)
+    assert [c["device"] for c in ds.attrs["cameras"]] == [f"realsense:{s}" for s in serials]
+    run = tmp_path / "run"
+    r = subprocess.run([str(BIN / "dp3-train"), str(demo), "--out", str(run), "--steps", "2", "--batch-size", "8",
+                        "--eval-episodes", "0", "--device", "cpu"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+
+    def deploy(*args):
+        return subprocess.run([str(BIN / "dp3-deploy"), str(run / "latest.pt"), "--robot", "sim", "--episodes", "1",
+                               "--max-steps", "6", "--no-browser", "--device", "cpu", *map(str, args)],
+                              capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+
+    out = tmp_path / "rollouts.zarr"
+    p = deploy(*cams, *calib, "--record", out)
+    assert p.returncode == 0, p.stdout + p.stderr
+    got = open_dataset(out)
+    ep = got.episode(0)
+    assert len(ep["action"]) == 6 and ep["depth_cam1"].shape == ep["depth"].shape and (ep["camera_skew"] <= 0.05).all()
+    assert [c["device"] for c in got.attrs["cameras"]] == [f"realsense:{s}" for s in serials]
+    assert [c["depth_key"] for c in got.attrs["cameras"]] == ["depth", "depth_cam1"]
+    np.testing.assert_allclose(got.attrs["cameras"][1]["extrinsics"], poses[1])
+    proc = PointCloudProcessor(processing_from_attrs(ds.attrs))
+    with open_camera(f"realsense-file:{recs[0]}", poses[0]) as a, open_camera(f"realsense-file:{recs[1]}",
+                                                                             poses[1]) as b:
+        for i in range(6):
+            fa, fb = a.read(), b.read()
+            np.testing.assert_array_equal(ep["depth_cam1"][i], fb.depth)
+            np.testing.assert_array_equal(ep["point_cloud"][i], fused_cloud([fa, fb], proc))
+    # what the policy was not trained on is refused before the robot moves, one error each
+    from dp3_toolkit.policy.deploy_cli import main as deploy_main
+
+    for args, message in (((*cams[:2], "--calibration", cals[0]), "trained on the fused clouds of 2 camera(s)"),
+                          ((*cams, "--calibration", cals[0]), "needs 2 --calibration files"),
+                          ((*cams[2:], *cams[:2], *calib[2:], *calib[:2]), "another order than the training data's")):
+        assert deploy_main([str(run / "latest.pt"), "--robot", "sim", "--no-browser", "--device", "cpu",
+                            *args]) == 1
+        err = capsys.readouterr().err
+        assert message in err and err.count("error:") == 1, err

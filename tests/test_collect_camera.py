@@ -31,7 +31,7 @@ def camera_to_base() -> np.ndarray:
     return T
 
 
-def make_recording(tmp_path: Path, frames: int) -> Path:
+def make_recording(tmp_path: Path, frames: int, serial: str = "123456789012") -> Path:
     d = StreamIntrinsics.from_rs(DEPTH)
     z = 0.75 / (rays(d) @ np.array([0.0, 0.3, 1.0]) / np.linalg.norm([0.0, 0.3, 1.0]))  # a tilted board
     raw = np.repeat(np.round(z / 0.001).astype(np.uint16)[None], frames, axis=0)
@@ -39,7 +39,7 @@ def make_recording(tmp_path: Path, frames: int) -> Path:
     rgb = np.random.default_rng(0).integers(0, 256, (frames, H, W, 3), dtype=np.uint8)
     T = np.eye(4)
     T[0, 3] = 0.015
-    return write_recording(tmp_path / "table.db3", raw, rgb, DEPTH, COLOR, T, fps=30)
+    return write_recording(tmp_path / "table.db3", raw, rgb, DEPTH, COLOR, T, fps=30, serial=serial)
 
 
 def calibration(tmp_path: Path, K: np.ndarray, size=(W, H)) -> Path:

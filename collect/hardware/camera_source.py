@@ -101,6 +101,23 @@ def camera_metadata(source: CameraSource, spec: str, calibration: Any = None,
     return cam
 
 
+def cameras_metadata(sources: list[CameraSource], specs: list[str], names: list[str],
+                     calibrations: list[Any] | None = None, calibration_paths: list[str | None] | None = None
+                     ) -> list[dict[str, Any]]:
+    """The dataset's ``cameras`` attribute for cameras fused into one cloud, in their fusing order: each one's
+    `camera_metadata` under its name in the dataset, with its ``device`` and the array its depth is stored in (the
+    first camera's is ``depth``, the others' ``depth_<name>``)."""
+    n = len(sources)
+    cals, paths = calibrations or [None] * n, calibration_paths or [None] * n
+    out = []
+    for i, (cam, spec, name, cal, path) in enumerate(zip(sources, specs, names, cals, paths, strict=True)):
+        meta = camera_metadata(cam, spec, cal, path)
+        meta["device"], meta["name"] = meta.get("name"), name
+        meta["depth_key"] = "depth" if i == 0 else f"depth_{name}"
+        out.append(meta)
+    return out
+
+
 def frame_points(frame: CameraFrame, extrinsics: np.ndarray, use_rgb: bool = False
                  ) -> tuple[np.ndarray, np.ndarray | None]:
     """Exact back-projection of the frame's valid depth pixels into the base frame (with their colours)."""
