@@ -218,13 +218,14 @@ class ExpertOperator(Operator):
         self._off = 0
         self._trail: list[np.ndarray] = []
         self._driving = False
+        self._origin: np.ndarray | None = None  # where this rollout's TCP began
         self.reason = ""
 
     def plan_path(self) -> np.ndarray:
         """The expert's waypoints planned from the current scene, from the TCP's episode start."""
         probe = self.task.make_expert()
         probe.reset()
-        points = [probe._start[0]]
+        points = [self._origin if self._origin is not None else probe._start[0]]
         for phase in getattr(probe, "_phases", []):
             points.append(np.asarray(phase()[0], float))
         return np.asarray(points)
@@ -244,7 +245,7 @@ class ExpertOperator(Operator):
         if self._driving or out:
             return out
         if step == 0:
-            self._off, self._trail = 0, []
+            self._off, self._trail, self._origin = 0, [], self.task.tcp_pose()[0].copy()
         dev = self.deviation()
         self._off = self._off + 1 if dev > self.rule.distance else 0
         if self._off >= self.rule.patience:
@@ -269,7 +270,7 @@ class ExpertOperator(Operator):
     def begin(self, state: Any, home: np.ndarray) -> None:
         # plans from the current state and continues at the phase the robot is on (a grasp is not let go)
         resume = getattr(self.expert, "resume", None)
-        self.phase = resume() if resume is not None else self.expert.reset()
+        self.phase = resume(start=self._origin) if resume is not None else self.expert.reset()
         self._driving = True
 
     def command(self, state: Any, dt: float) -> np.ndarray:
@@ -280,7 +281,7 @@ class ExpertOperator(Operator):
 
     def reset(self) -> None:
         """A new rollout."""
-        self._driving, self._off, self._trail, self.reason = False, 0, [], ""
+        self._driving, self._off, self._trail, self._origin, self.reason = False, 0, [], None, ""
 
     def status_text(self) -> str:
         return f"expert ({self.reason})" if self.reason else "expert"

@@ -552,19 +552,22 @@ class WaypointExpert(Expert):
         self._n = 0
         self._i = 0
 
-    def resume(self, tolerance: float = 0.03) -> int:
+    def resume(self, tolerance: float = 0.03, start: np.ndarray | None = None, line_up_speed: float = 0.015) -> int:
         """Take over from the current state, mid-episode: plan the phases from the scene as it is now and continue at
-        the phase whose path the TCP is on (within ``tolerance`` m of the segment into that phase's goal, with the tool
-        open or closed as that phase wants it), so a held object is not let go and a reached pose not redone; from
-        the first phase when the TCP is on none of them. Returns the phase it continues at."""
+        the phase whose path the TCP is nearest (the segment into that phase's goal, with the tool open or closed as
+        that phase wants it), so a held object is not let go and a reached pose not redone. ``start`` is where the
+        episode's TCP began (the plan's first point; default: where it is now). A TCP further than ``tolerance`` m
+        from that path first lines up — a straight move to the path's nearest point, the tool as it is, at
+        ``line_up_speed`` m per step — instead of going back along the path. Returns the phase it continues at."""
         self.reset()
         pos, _ = self.task.tcp_pose()
         tool = np.asarray(self.task._tool_cmd, dtype=float)
         lo, hi = np.asarray(self.task.tool_low, float), np.asarray(self.task.tool_high, float)
         closed_now = float(np.mean((tool - lo) / np.maximum(hi - lo, 1e-9))) < 0.5
         goals = [phase() for phase in self._phases]
-        points = [self._start[0]] + [np.asarray(g[0], float) for g in goals]
-        best, best_d = 0, np.inf
+        points = [np.asarray(start, float) if start is not None else self._start[0]] + [np.asarray(g[0], float)
+                                                                                        for g in goals]
+        best, best_d, best_p = None, np.inf, pos
         for k, g in enumerate(goals):
             g_tool = np.atleast_1d(np.asarray(g[2], float))
             if (float(np.mean((g_tool - lo) / np.maximum(hi - lo, 1e-9))) < 0.5) != closed_now:
@@ -574,11 +577,16 @@ class WaypointExpert(Expert):
             t = float(np.clip(np.dot(pos - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
             d = float(np.linalg.norm(a + t * ab - pos))
             if d < best_d:
-                best, best_d = k, d
-        start = best if best_d <= tolerance else 0
+                best, best_d, best_p = k, d, a + t * ab
         self._phases = self.phases()  # fresh callables: the goals are computed again when each phase starts
-        self._k = start - 1
-        return start
+        if best is None:  # no phase wants the tool as it is: from the first phase
+            self._k = -1
+            return 0
+        if best_d > tolerance:
+            rot, steps = np.asarray(goals[best][1], float), max(2, int(np.ceil(best_d / line_up_speed)))
+            self._phases.insert(best, lambda: (best_p, rot, tool, steps))
+        self._k = best - 1
+        return best
 
     def act(self) -> np.ndarray:
         if self._i >= self._n:
