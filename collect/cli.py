@@ -97,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--height", type=int, default=84, help="depth camera height (px)")
     ap.add_argument("--rgb", action="store_true", help="also record RGB images (data/img)")
     ap.add_argument("--num-points", type=int, default=1024, help="points per cloud after FPS (512 or 1024)")
+    ap.add_argument("--voxel-size", type=float, metavar="M",
+                    help="voxel grid (m) between the crop and FPS: dense real cameras (640×480, several fused) "
+                         "sample faster and more evenly; stored in the processing record, so training, evaluation "
+                         "and deployment repeat it")
     ap.add_argument("--hand-source", help="hand tracking input (implies --source hand): webcam:N (default), "
                                           "video:PATH, file:PATH (.npz landmarks), visionpro:IP")
     ap.add_argument("--retarget", choices=("dexpilot", "vector"), default="dexpilot",
@@ -219,7 +223,7 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError("--calibration places a real camera; the simulated camera (--camera sim) needs none")
     out = _out_path(args.out or f"data/{task_name}.zarr")
     config = TaskConfig(control_hz=args.control_hz, camera=CameraConfig(args.width, args.height, rgb=args.rgb),
-                        num_points=args.num_points,
+                        num_points=args.num_points, voxel_size=args.voxel_size,
                         terminate_on_success=source == "scripted" and args.scripted_until == "success",
                         camera_source=camera_source, calibration=args.calibration,
                         camera_filters=tuple(f for f in args.camera_filters.split(",") if f),
@@ -340,7 +344,7 @@ def _run_interface(args: argparse.Namespace) -> int:
     from dp3_toolkit.collect.connect import open_robot
     from dp3_toolkit.collect.hardware.robot_io import SafeRobot, SafetyLimits
     from dp3_toolkit.collect.robot_task import RobotTask
-    from dp3_toolkit.dataset.pointcloud import CropBox
+    from dp3_toolkit.dataset.pointcloud import CropBox, PointCloudConfig
 
     kind, _, arg = args.robot.partition(":")
     sim = kind == "sim"
@@ -397,7 +401,9 @@ def _run_interface(args: argparse.Namespace) -> int:
         safe = SafeRobot(inner, SafetyLimits(workspace=workspace, max_tcp_speed=args.max_speed,
                                              period=1.0 / args.control_hz))
         camera, extrinsics, cal = _interface_camera(args, inner, sim)
+        processing = PointCloudConfig(num_points=args.num_points, crop=crop, voxel_size=args.voxel_size)
         task = RobotTask(task_name, safe, camera, crop=crop, control_hz=args.control_hz, num_points=args.num_points,
+                         processing=processing,
                          robot_name=robot_name, extrinsics=extrinsics,
                          home_rotation=home if home is not None else (inner.home_rotation if sim else None),
                          reset_scene=inner.reset if sim else None, detector=inner.is_success if sim else None,

@@ -102,9 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop", nargs=6, type=float, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"))
     p.add_argument("--num-points", type=int)
     p.add_argument("--rgb", action="store_true", help="6-channel clouds coloured from data/img")
-    p.add_argument("--voxel-size", type=float, metavar="M", help="voxel downsampling (m) before sampling")
-    p.add_argument("--outliers", type=int, default=0, metavar="K",
-                   help="statistical outlier removal over K neighbours (2 std) before sampling")
+    p.add_argument("--voxel-size", type=float, metavar="M",
+                   help="voxel downsampling (m) before sampling (default: the recording's; 0: none)")
+    p.add_argument("--outliers", type=int, metavar="K",
+                   help="statistical outlier removal over K neighbours (2 std) before sampling (default: the "
+                        "recording's; 0: none)")
 
     p = sub.add_parser("export-mcap", help="write the dataset as an MCAP log (Foxglove)")
     p.add_argument("dataset")

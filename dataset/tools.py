@@ -25,6 +25,7 @@ from dp3_toolkit.dataset.pointcloud import (
     PointCloudConfig,
     PointCloudProcessor,
     backproject,
+    processing_from_attrs,
 )
 from dp3_toolkit.dataset.store import COMPATIBILITY_KEYS, Dataset, DatasetWriter, check_compatible, open_dataset
 
@@ -347,18 +348,22 @@ def reprocess(
     num_points: int | None = None,
     use_rgb: bool = False,
     voxel_size: float | None = None,
-    outlier_neighbors: int = 0,
+    outlier_neighbors: int | None = None,
     camera: dict[str, Any] | None = None,
     progress: Progress = _no_progress,
 ) -> int:
     """Regenerate every frame's cloud from stored depth and camera metadata into a new store at ``out``: every
     camera the recording fused, in the base frame, processed once; the new processing settings are recorded in its
-    ``point_cloud_processing`` attribute. ``camera`` replaces the (first) camera's record (e.g. a new calibration's
-    extrinsics) and is written to the new store."""
+    ``point_cloud_processing`` attribute. A setting not given (None) is the recording's own (its processing record:
+    voxel grid, outlier filter, sampling, colour), so no option gives back the stored clouds; ``voxel_size=0`` and
+    ``outlier_neighbors=0`` turn those filters off. ``camera`` replaces the (first) camera's record (e.g. a new
+    calibration's extrinsics) and is written to the new store."""
     p, o = str(path), str(out)
     ds = open_dataset(p)
     if Path(o).exists():
         raise DatasetError(f"{o} already exists; reprocess writes a new dataset, choose another output path")
+    recorded = processing_from_attrs(ds.attrs)
+    use_rgb = use_rgb or bool(recorded is not None and recorded.use_rgb)
     stored = list(ds.attrs.get("cameras") or [ds.attrs.get("camera") or {}])
     records = [camera if camera is not None else stored[0], *stored[1:]]  # every camera the recording fused
     sources = []
@@ -377,8 +382,12 @@ def reprocess(
     old_crop = ds.attrs.get("crop_box")
     crop = crop or (CropBox(tuple(old_crop[0]), tuple(old_crop[1])) if old_crop else None)
     n = num_points or int(ds.attrs.get("num_points") or ds.data["point_cloud"].shape[1])
-    proc = PointCloudProcessor(PointCloudConfig(num_points=n, crop=crop, use_rgb=use_rgb, voxel_size=voxel_size,
-                                                outlier_neighbors=outlier_neighbors))
+    was = recorded or PointCloudConfig(num_points=n)
+    voxel = was.voxel_size if voxel_size is None else (voxel_size or None)
+    proc = PointCloudProcessor(PointCloudConfig(
+        num_points=n, crop=crop, use_rgb=use_rgb, fps=was.fps, voxel_size=voxel,
+        outlier_neighbors=was.outlier_neighbors if outlier_neighbors is None else outlier_neighbors,
+        outlier_std=was.outlier_std))
     def transform(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {**frames, "point_cloud": depth_clouds(frames, sources, proc, ds.attrs.get("home_rotation"))}
 

@@ -450,3 +450,33 @@ def test_hand_driver_live_path_clutch_and_browser_status(tmp_path):
     finally:
         lc.server.stop()
         driver.close()
+
+
+def test_a_voxel_grid_is_recorded_in_the_processing_and_repeated_from_it(tmp_path):
+    """--voxel-size puts a voxel grid between the crop and FPS: the dataset's processing record holds it, the stored
+    clouds are that processing of the stored depth (dp3-dataset reprocess with the record gives them back), and the
+    evaluation task rebuilt from the record (what dp3-eval and dp3-deploy run) voxelizes the same way."""
+    from dp3_toolkit.dataset.cli import main as dataset_main
+    from dp3_toolkit.dataset.pointcloud import processing_from_attrs
+    from dp3_toolkit.policy.evaluate import make_eval_task
+
+    out = tmp_path / "vox.zarr"
+    r = run("--robot", "gripper", "--source", "scripted", "--episodes", "1", "--num-points", "256", "--voxel-size",
+            "0.01", "--width", "128", "--height", "128", "--out", str(out), "--no-mcap")
+    assert r.returncode == 0, r.stderr
+    ds = open_dataset(out)
+    proc = processing_from_attrs(ds.attrs)
+    assert proc.voxel_size == 0.01 and proc.num_points == 256
+    clouds = ds.data["point_cloud"][:]
+    filled = (np.abs(clouds).sum(-1) > 0).sum(-1)
+    assert filled.min() > 20 and filled.min() < 256  # 1 cm cells: fewer points than the 128×128 pixels gave
+    re = tmp_path / "re.zarr"
+    assert dataset_main(["reprocess", str(out), "-o", str(re)]) == 0
+    np.testing.assert_array_equal(open_dataset(re).data["point_cloud"][:], clouds)
+    task = make_eval_task(ds.attrs)
+    assert task.pointcloud.config == proc
+    task.close()
+    bad = tmp_path / "bad.zarr"
+    r = run("--robot", "gripper", "--source", "scripted", "--episodes", "1", "--voxel-size", "0", "--out", str(bad),
+            "--no-mcap")
+    assert r.returncode == 1 and "voxel_size must be positive" in r.stderr and not bad.exists()
