@@ -15,8 +15,8 @@ when control comes back.
 - `HandOperator`: hand tracking on the simulated workcell (`hand_teleop`); Enter takes over and hands back.
 - `ExpertOperator`: simulation only — the task's scripted expert, restarted from the current state when it takes
   over (`WaypointExpert.resume`: at the phase the robot is on, so a held object is not let go), and
-  `InterventionRule`, which decides when: the TCP further than ``distance`` from the expert's plan for ``patience``
-  steps, the arm and the tool standing still (less than ``stuck_distance`` of TCP motion over ``stuck_steps``
+  `InterventionRule`, which decides when: the TCP further than ``distance`` from the expert's plan (made at the
+  rollout's start) for ``patience`` steps, the arm and the tool standing still (less than ``stuck_distance`` of TCP motion over ``stuck_steps``
   steps), or no success by ``stall`` of the episode's steps.
 """
 
@@ -219,6 +219,7 @@ class ExpertOperator(Operator):
         self._trail: list[np.ndarray] = []
         self._driving = False
         self._origin: np.ndarray | None = None  # where this rollout's TCP began
+        self._plan: np.ndarray | None = None  # the expert's waypoints as planned at the rollout's start
         self.reason = ""
 
     def plan_path(self) -> np.ndarray:
@@ -231,8 +232,10 @@ class ExpertOperator(Operator):
         return np.asarray(points)
 
     def deviation(self) -> float:
+        """How far the TCP is from the plan the expert made at the rollout's start (m): the object may move later
+        — the policy pushing or lifting it — without moving the plan the policy is measured against."""
         p, _ = self.task.tcp_pose()
-        path = self.plan_path()
+        path = self._plan if self._plan is not None else self.plan_path()
         if len(path) < 2:
             return 0.0
         a, b = path[:-1], path[1:]
@@ -246,6 +249,7 @@ class ExpertOperator(Operator):
             return out
         if step == 0:
             self._off, self._trail, self._origin = 0, [], self.task.tcp_pose()[0].copy()
+            self._plan = self.plan_path()
         dev = self.deviation()
         self._off = self._off + 1 if dev > self.rule.distance else 0
         if self._off >= self.rule.patience:
@@ -281,7 +285,7 @@ class ExpertOperator(Operator):
 
     def reset(self) -> None:
         """A new rollout."""
-        self._driving, self._off, self._trail, self._origin, self.reason = False, 0, [], None, ""
+        self._driving, self._off, self._trail, self._origin, self._plan, self.reason = False, 0, [], None, None, ""
 
     def status_text(self) -> str:
         return f"expert ({self.reason})" if self.reason else "expert"

@@ -208,10 +208,11 @@ def test_the_expert_takes_over_from_any_state_mid_episode():
     task.close()
 
 
-def test_an_expert_taking_over_off_its_path_lines_up_instead_of_going_back():
+def test_an_expert_taking_over_off_its_path_measures_from_the_start_and_goes_back_to_the_approach():
     """The stand-in operator measures the TCP against the plan from where the rollout began (not from where the TCP
-    is now, which made every deviation zero), and `resume` from a TCP 5 cm beside the descent lines up at the
-    height it is at and goes on down — it does not climb back to the approach pose — and the task ends solved."""
+    is now, which made every deviation zero); `resume` from a TCP 5 cm beside the descent goes back to the approach
+    pose above the cube (the descent's first waypoint) instead of cutting across to the cube at its height, then
+    down, and the task ends solved; on the path it continues the descent."""
     from dp3_toolkit.collect.sim import SimRobot
     from dp3_toolkit.collect.takeover import ExpertOperator
 
@@ -220,30 +221,27 @@ def test_an_expert_taking_over_off_its_path_lines_up_instead_of_going_back():
     robot = SimRobot.from_task(task, seed=4)
     op = ExpertOperator(task)
     op.requests(robot.state(), 0)  # the rollout's first step: where it began
+    origin = op.plan_path()[0]
     expert = task.make_expert()
     expert.reset()
     for _ in range(14 + 5):  # to the approach pose above the cube, then halfway down
         task.step(expert.act())
     pos, rot = task.tcp_pose()
     assert op.deviation() < 0.01
+    assert task.make_expert().resume(start=origin) == 1  # on the path: the descent goes on
     for _ in range(8):  # 5 cm sideways, the gripper open
         task.step(task.pose_action(pos + [0.0, 0.05, 0.0], rot, task.tool_high))
     off, _ = task.tcp_pose()
     assert 0.04 < op.deviation() < 0.06, op.deviation()
     resumed = task.make_expert()
-    assert resumed.resume(start=op.plan_path()[0]) == 1  # the descent, after lining up
-    zs = []
-    for _ in range(60):
-        action = resumed.act()
-        task.step(action)
-        zs.append(task.tcp_pose()[0][2])
-        if action[6] < 0.5 * (task.tool_low[0] + task.tool_high[0]):
-            break  # closing on the cube
-    assert max(zs) < off[2] + 0.005, (max(zs), off[2])
-    for _ in range(40):
+    assert resumed.resume(start=origin) == 0  # back to the approach pose first
+    above = op.plan_path()[1]  # the first waypoint: above the cube
+    closest = np.inf
+    for _ in range(80):
         task.step(resumed.act())
+        closest = min(closest, float(np.linalg.norm(task.tcp_pose()[0] - above)))
         if resumed.done:
             break
-    assert task.is_success()
+    assert closest < 0.01 and task.is_success()
     robot.close()
     task.close()

@@ -552,13 +552,14 @@ class WaypointExpert(Expert):
         self._n = 0
         self._i = 0
 
-    def resume(self, tolerance: float = 0.03, start: np.ndarray | None = None, line_up_speed: float = 0.015) -> int:
+    def resume(self, tolerance: float = 0.03, start: np.ndarray | None = None) -> int:
         """Take over from the current state, mid-episode: plan the phases from the scene as it is now and continue at
         the phase whose path the TCP is nearest (the segment into that phase's goal, with the tool open or closed as
         that phase wants it), so a held object is not let go and a reached pose not redone. ``start`` is where the
         episode's TCP began (the plan's first point; default: where it is now). A TCP further than ``tolerance`` m
-        from that path first lines up — a straight move to the path's nearest point, the tool as it is, at
-        ``line_up_speed`` m per step — instead of going back along the path. Returns the phase it continues at."""
+        from that path first goes back to the segment's first waypoint (the phase before: e.g. the approach pose
+        above the object) rather than cutting across to the path near the object. Returns the phase it continues
+        at."""
         self.reset()
         pos, _ = self.task.tcp_pose()
         tool = np.asarray(self.task._tool_cmd, dtype=float)
@@ -567,7 +568,7 @@ class WaypointExpert(Expert):
         goals = [phase() for phase in self._phases]
         points = [np.asarray(start, float) if start is not None else self._start[0]] + [np.asarray(g[0], float)
                                                                                         for g in goals]
-        best, best_d, best_p = None, np.inf, pos
+        best, best_d = None, np.inf
         for k, g in enumerate(goals):
             g_tool = np.atleast_1d(np.asarray(g[2], float))
             if (float(np.mean((g_tool - lo) / np.maximum(hi - lo, 1e-9))) < 0.5) != closed_now:
@@ -577,14 +578,14 @@ class WaypointExpert(Expert):
             t = float(np.clip(np.dot(pos - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
             d = float(np.linalg.norm(a + t * ab - pos))
             if d < best_d:
-                best, best_d, best_p = k, d, a + t * ab
-        self._phases = self.phases()  # fresh callables: the goals are computed again when each phase starts
+                best, best_d = k, d
         if best is None:  # no phase wants the tool as it is: from the first phase
-            self._k = -1
-            return 0
-        if best_d > tolerance:
-            rot, steps = np.asarray(goals[best][1], float), max(2, int(np.ceil(best_d / line_up_speed)))
-            self._phases.insert(best, lambda: (best_p, rot, tool, steps))
+            best = 0
+        elif best_d > tolerance and best > 0:
+            prev = np.atleast_1d(np.asarray(goals[best - 1][2], float))
+            if (float(np.mean((prev - lo) / np.maximum(hi - lo, 1e-9))) < 0.5) == closed_now:
+                best -= 1  # back to the segment's first waypoint, the tool as it is
+        self._phases = self.phases()  # fresh callables: the goals are computed again when each phase starts
         self._k = best - 1
         return best
 
