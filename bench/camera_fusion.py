@@ -47,6 +47,8 @@ def main() -> None:
     proc = task.pointcloud
     voxel = PointCloudProcessor(dataclasses.replace(proc.config, voxel_size=args.voxel))
     task.close()
+    for p in (proc, voxel):  # imports and first-call set-up (open3d's) are not timed
+        fused_cloud(sets[0], p)
     for rep in range(3):
         t0 = time.perf_counter()
         for fs in sets:
