@@ -564,14 +564,17 @@ class WaypointExpert(Expert):
         pos, _ = self.task.tcp_pose()
         tool = np.asarray(self.task._tool_cmd, dtype=float)
         lo, hi = np.asarray(self.task.tool_low, float), np.asarray(self.task.tool_high, float)
-        closed_now = float(np.mean((tool - lo) / np.maximum(hi - lo, 1e-9))) < 0.5
+
+        def closed(v) -> bool:  # the tool nearer its closed end than its open one
+            return float(np.mean((np.atleast_1d(np.asarray(v, float)) - lo) / np.maximum(hi - lo, 1e-9))) < 0.5
+
+        closed_now = closed(tool)
         goals = [phase() for phase in self._phases]
         points = [np.asarray(start, float) if start is not None else self._start[0]] + [np.asarray(g[0], float)
                                                                                         for g in goals]
         best, best_d = None, np.inf
         for k, g in enumerate(goals):
-            g_tool = np.atleast_1d(np.asarray(g[2], float))
-            if (float(np.mean((g_tool - lo) / np.maximum(hi - lo, 1e-9))) < 0.5) != closed_now:
+            if closed(g[2]) != closed_now:
                 continue
             a, b = points[k], points[k + 1]
             ab = b - a
@@ -582,8 +585,7 @@ class WaypointExpert(Expert):
         if best is None:  # no phase wants the tool as it is: from the first phase
             best = 0
         elif best_d > tolerance and best > 0:
-            prev = np.atleast_1d(np.asarray(goals[best - 1][2], float))
-            if (float(np.mean((prev - lo) / np.maximum(hi - lo, 1e-9))) < 0.5) == closed_now:
+            if closed(goals[best - 1][2]) == closed_now:
                 best -= 1  # back to the segment's first waypoint, the tool as it is
         self._phases = self.phases()  # fresh callables: the goals are computed again when each phase starts
         self._k = best - 1
