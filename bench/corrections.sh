@@ -12,7 +12,8 @@
 # control: as many human frames as the rounds' takeovers hold, as fresh scripted demos (whole episodes from new
 # scenes, until their frames reach that count) → dp3-train on the 10 demos plus those → dp3-eval. One table row per
 # run: success, human frames beyond the 10 demos, and success gained per 100 human frames.
-# Extra dp3-train options: DP3_TRAIN_ARGS (e.g. "--steps 1500"). RESUME=1 keeps the stages OUT_DIR already holds
+# Extra dp3-train options: DP3_TRAIN_ARGS (e.g. "--steps 1500"); extra dp3-deploy options: DP3_DEPLOY_ARGS (the
+# stand-in's rule, e.g. "--intervene-distance 0" for an operator who steps in only when the policy stalls). RESUME=1 keeps the stages OUT_DIR already holds
 # (a trained run with its evaluation, a recorded round) instead of starting the task again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -48,9 +49,10 @@ for t in "${tasks[@]}"; do
   sets=("$d/demos.zarr")
   human=0
   for r in $(seq 1 "$rounds"); do
+    # shellcheck disable=SC2086
     have "$d/corrections$r.zarr" || "$bin/dp3-deploy" "$d/run$((r - 1))/latest.pt" --robot sim \
       --episodes "$rollouts" --until-corrected 10 --seed $((100000 * seed + 50000 + 1000 * r)) --takeover expert \
-      --record "$d/corrections$r.zarr" --no-browser < /dev/null > "$d/deploy$r.log" 2>&1
+      --record "$d/corrections$r.zarr" --no-browser ${DP3_DEPLOY_ARGS:-} < /dev/null > "$d/deploy$r.log" 2>&1
     grep -a "^takeovers:" "$d/deploy$r.log" | sed "s/^/  round $r: /"
     sets+=("$d/corrections$r.zarr")
     human=$((human + $(frames "$d/corrections$r.zarr")))

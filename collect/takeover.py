@@ -192,9 +192,10 @@ class HandOperator(Operator):
 @dataclass
 class InterventionRule:
     """When the stand-in operator takes over: the TCP more than ``distance`` m from the expert's plan (the polyline
-    through its waypoints, planned from the current scene) for ``patience`` consecutive steps; the TCP moving less
+    through its waypoints, planned at the rollout's start) for ``patience`` consecutive steps; the TCP moving less
     than ``stuck_distance`` m over the last ``stuck_steps`` steps with the task unsolved (no progress); or the task
-    not solved after ``stall`` × the episode's steps."""
+    not solved after ``stall`` × the episode's steps. ``distance=0`` or ``stuck_steps=0`` turns that rule off (an
+    operator who steps in only when the policy stalls)."""
 
     distance: float = 0.04
     patience: int = 3
@@ -250,14 +251,14 @@ class ExpertOperator(Operator):
         if step == 0:
             self._off, self._trail, self._origin = 0, [], self.task.tcp_pose()[0].copy()
             self._plan = self.plan_path()
-        dev = self.deviation()
-        self._off = self._off + 1 if dev > self.rule.distance else 0
-        if self._off >= self.rule.patience:
+        dev = self.deviation() if self.rule.distance > 0 else 0.0
+        self._off = self._off + 1 if self.rule.distance > 0 and dev > self.rule.distance else 0
+        if self.rule.distance > 0 and self._off >= self.rule.patience:
             self.reason = f"{dev * 100:.1f} cm off the expert's plan for {self._off} steps"
             return ["toggle"]
         self._trail.append(np.concatenate([self.task.tcp_pose()[0], np.atleast_1d(state.tool)]))
         n = self.rule.stuck_steps
-        if len(self._trail) > n and not self.task.is_success():
+        if n > 0 and len(self._trail) > n and not self.task.is_success():
             window = np.asarray(self._trail[-1 - n:])
             moved = float(np.linalg.norm(window[-1, :3] - window[0, :3]))
             span = np.asarray(self.task.tool_high, float) - np.asarray(self.task.tool_low, float)

@@ -74,8 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="spacemouse / gamepad: auto, a device path, or file:PATH (a recorded report stream)")
     tk.add_argument("--hand-source", help="hand: webcam:N, video:PATH, file:PATH, visionpro:IP (simulated robot)")
     tk.add_argument("--intervene-distance", type=float, default=0.04, metavar="M",
-                    help="expert: step in when the TCP is this far from the expert's plan (default 0.04 m) ...")
+                    help="expert: step in when the TCP is this far from the expert's plan (default 0.04 m; 0: never "
+                         "for distance) ...")
     tk.add_argument("--intervene-patience", type=int, default=3, metavar="N", help="... for N steps (default 3)")
+    tk.add_argument("--intervene-stuck", type=int, default=15, metavar="N",
+                    help="expert: also step in when the TCP moved under 1 cm and the tool stood still for N steps "
+                         "with the task unsolved (default 15; 0: never)")
     tk.add_argument("--intervene-stall", type=float, default=0.9, metavar="F",
                     help="expert: also step in when the task is not solved after F of the steps (default 0.9)")
     tk.add_argument("--until-corrected", type=int, metavar="N",
@@ -119,6 +123,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.until_corrected is not None and (args.until_corrected <= 0 or not args.takeover):
         raise ValueError("--until-corrected N needs a positive N and --takeover (who corrects the rollouts)"
                          if args.takeover else "--until-corrected counts corrected rollouts: give --takeover too")
+    if args.intervene_distance < 0 or args.intervene_patience <= 0 or args.intervene_stuck < 0 \
+            or not 0 < args.intervene_stall <= 1:
+        raise ValueError("--intervene-distance and --intervene-stuck must be >= 0 (0 turns that rule off), "
+                         "--intervene-patience positive, and --intervene-stall a share of the steps in (0, 1]")
     from dp3_toolkit.dataset.store import dataset_exists, is_url
 
     if args.record and (dataset_exists(args.record) if is_url(args.record) else Path(args.record).exists()):
@@ -140,6 +148,11 @@ def _run(args: argparse.Namespace) -> int:
     done = None
     if sim:
         rendered = args.camera == "sim"  # else real cameras watch the simulated arm (a dry run of a real set-up)
+        real = _real_cameras(meta)
+        if rendered and real:
+            raise DeploymentError(f"the policy was trained on the real camera(s) {', '.join(real)}: the simulated "
+                                  f"workcell cannot render them; give them (or their recordings) with --camera SPEC "
+                                  f"--calibration FILE, once per camera in that order")
         task = make_eval_task(meta, render=rendered)
         check_task(policy, task, cameras=rendered)
         if args.realtime:
@@ -283,10 +296,17 @@ def _operator(args, robot, task, sim: bool):
 
     in_process = task if sim and not args.realtime else None
     rule = takeover.InterventionRule(distance=args.intervene_distance, patience=args.intervene_patience,
-                                     stall=args.intervene_stall)
+                                     stuck_steps=args.intervene_stuck, stall=args.intervene_stall)
     return takeover.make_operator(args.takeover, robot, in_process, device=args.takeover_device,
                                   hand_source=args.hand_source, rule=rule,
                                   max_steps=args.max_steps or (task.max_steps if task is not None else None))
+
+
+def _real_cameras(meta: dict) -> list[str]:
+    """The names of the training data's cameras that were real devices or their recordings (not the workcell's)."""
+    cams = meta.get("cameras") or ([meta["camera"]] if meta.get("camera") else [])
+    return [str(c.get("device") or c.get("name")) for c in cams
+            if (c.get("source") or {}).get("kind") not in (None, "mujoco")]
 
 
 def _camera(args, robot, policy, sim: bool):

@@ -224,7 +224,8 @@ def test_a_policy_trained_on_two_real_cameras_is_deployed_with_both(tmp_path, ca
     """Two RealSense recordings (two serials), each placed by its own calibration: a demonstration recorded from a
     SpaceMouse stream through the robot interface, a policy trained on it, and dp3-deploy with both cameras again —
     each frame's cloud is both cameras' points processed once, both depths and the skew are recorded with the
-    cameras that watched; one camera, a missing calibration or the cameras swapped are refused."""
+    cameras that watched; one camera, a missing calibration, the cameras swapped or the workcell's simulated camera
+    in their place are refused."""
     from device_helpers import COMPACT, button_report, device_to_raw, spacemouse_reports
     from dp3_toolkit.collect.hardware.calibration import Calibration
     from dp3_toolkit.collect.hardware.cameras import open_camera
@@ -290,7 +291,8 @@ def test_a_policy_trained_on_two_real_cameras_is_deployed_with_both(tmp_path, ca
 
     for args, message in (((*cams[:2], "--calibration", cals[0]), "trained on the fused clouds of 2 camera(s)"),
                           ((*cams, "--calibration", cals[0]), "needs 2 --calibration files"),
-                          ((*cams[2:], *cams[:2], *calib[2:], *calib[:2]), "another order than the training data's")):
+                          ((*cams[2:], *cams[:2], *calib[2:], *calib[:2]), "another order than the training data's"),
+                          ((), "trained on the real camera(s) realsense:111111111111, realsense:222222222222")):
         assert deploy_main([str(run / "latest.pt"), "--robot", "sim", "--no-browser", "--device", "cpu",
                             *args]) == 1
         err = capsys.readouterr().err

@@ -213,6 +213,11 @@ def test_refusals(lift_run, lift_demos, corrections, tmp_path):
     r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--until-corrected", "2", "--no-browser"],
                        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert r.returncode == 1 and "give --takeover too" in r.stderr and r.stderr.count("error:") == 1, r.stderr
+    # a rule that cannot be met is refused before anything runs
+    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--takeover", "expert",
+                        "--intervene-stuck", "-1", "--no-browser"], capture_output=True, text=True, timeout=120,
+                       stdin=subprocess.DEVNULL)
+    assert r.returncode == 1 and "0 turns that rule off" in r.stderr and r.stderr.count("error:") == 1, r.stderr
     # the expert reads the task in this process: not beside the real-time robot process
     r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--realtime", "--takeover",
                         "expert", "--no-browser"], capture_output=True, text=True, timeout=120,

@@ -245,3 +245,57 @@ def test_an_expert_taking_over_off_its_path_measures_from_the_start_and_goes_bac
     assert closest < 0.01 and task.is_success()
     robot.close()
     task.close()
+
+
+def test_the_intervention_rules_fire_in_turn_and_each_one_can_be_turned_off():
+    """A TCP held 5 cm beside the plan: the default rule steps in for the distance after its patience; with the
+    distance rule off it steps in once the TCP has stood still for ``stuck_steps``; with that off too only when the
+    task is still unsolved at ``stall`` of the steps — an operator who steps in only where the policy fails."""
+    from dp3_toolkit.collect.sim import SimRobot
+    from dp3_toolkit.collect.takeover import ExpertOperator, InterventionRule
+
+    fired = {}
+    for name, rule in {"default": InterventionRule(), "stuck": InterventionRule(distance=0),
+                       "stall": InterventionRule(distance=0, stuck_steps=0, stall=0.5)}.items():
+        task = collect.make_task("lift", "gripper", collect.TaskConfig(render=False))
+        task.reset(seed=4)
+        robot = SimRobot.from_task(task, seed=4)
+        op = ExpertOperator(task, rule, max_steps=60)
+        pos, rot = task.tcp_pose()
+        for step in range(60):
+            if op.requests(robot.state(), step):
+                fired[name] = (step, op.reason)
+                break
+            task.step(task.pose_action(pos + [0.0, 0.05, 0.0], rot, task.tool_high))
+        robot.close()
+        task.close()
+    assert fired["default"][1].endswith("off the expert's plan for 3 steps") and fired["default"][0] < 15, fired
+    assert fired["stuck"][1].startswith("stuck:") and 15 <= fired["stuck"][0] < 30, fired
+    assert fired["stall"] == (30, "no success after 30 of 60 steps"), fired
+
+
+def test_the_drill_expert_taking_over_with_the_drill_in_hand_keeps_it():
+    """The Allegro hand's open and grasp postures have the same mean joint position (the claw's fingers close while
+    its thumb opens), so the hand's state is the nearer of the phases' postures, not the side of the range's
+    midpoint. With the drill grasped and the lift begun (it runs up the descent's line), `resume` continues the lift
+    with the hand closed instead of going back up to the approach pose with it open, and the task ends solved."""
+    task = collect.make_task("drill", "allegro", collect.TaskConfig(render=False))
+    task.reset(seed=1)
+    expert = task.make_expert()
+    expert.reset()
+    for _ in range(16 + 10 + 8 + 2 + 3):  # above the barrel, down, the hand closing, holding, 3 steps of the lift
+        task.step(expert.act())
+    lo, hi = np.asarray(task.tool_low, float), np.asarray(task.tool_high, float)
+    closed = np.asarray(task._tool_cmd, float).copy()
+    resumed = task.make_expert()
+    assert resumed.resume() >= 2  # a closed-hand phase, not the approach (0) or the descent (1) on the same line
+    opened = np.asarray(expert._phases[0]()[2], float)
+    for _ in range(80):
+        action = resumed.act()
+        hand = action[-len(lo):]
+        assert np.linalg.norm((hand - closed) / (hi - lo)) < np.linalg.norm((hand - opened) / (hi - lo))
+        task.step(action)
+        if resumed.done:
+            break
+    assert task.is_success()
+    task.close()

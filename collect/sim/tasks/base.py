@@ -564,17 +564,24 @@ class WaypointExpert(Expert):
         pos, _ = self.task.tcp_pose()
         tool = np.asarray(self.task._tool_cmd, dtype=float)
         lo, hi = np.asarray(self.task.tool_low, float), np.asarray(self.task.tool_high, float)
-
-        def closed(v) -> bool:  # the tool nearer its closed end than its open one
-            return float(np.mean((np.atleast_1d(np.asarray(v, float)) - lo) / np.maximum(hi - lo, 1e-9))) < 0.5
-
-        closed_now = closed(tool)
         goals = [phase() for phase in self._phases]
+
+        def unit(v) -> np.ndarray:  # a tool command as a share of each joint's range
+            return (np.atleast_1d(np.asarray(v, float)) - lo) / np.maximum(hi - lo, 1e-9)
+
+        # the tool's state is the nearest of the postures the phases command (open, grasp, ...): the side of the
+        # range's midpoint would not do for a hand whose grasp closes some joints and opens others
+        postures = [unit(g[2]) for g in goals]
+        now = postures[int(np.argmin([np.linalg.norm(q - unit(tool)) for q in postures]))]
+
+        def as_now(k: int) -> bool:  # phase k wants the tool as it is now
+            return float(np.sqrt(np.mean((postures[k] - now) ** 2))) < 0.05
+
         points = [np.asarray(start, float) if start is not None else self._start[0]] + [np.asarray(g[0], float)
                                                                                         for g in goals]
-        best, best_d = None, np.inf
-        for k, g in enumerate(goals):
-            if closed(g[2]) != closed_now:
+        best, best_d = 0, np.inf
+        for k in range(len(goals)):
+            if not as_now(k):
                 continue
             a, b = points[k], points[k + 1]
             ab = b - a
@@ -582,11 +589,8 @@ class WaypointExpert(Expert):
             d = float(np.linalg.norm(a + t * ab - pos))
             if d < best_d:
                 best, best_d = k, d
-        if best is None:  # no phase wants the tool as it is: from the first phase
-            best = 0
-        elif best_d > tolerance and best > 0:
-            if closed(goals[best - 1][2]) == closed_now:
-                best -= 1  # back to the segment's first waypoint, the tool as it is
+        if best_d > tolerance and best > 0 and as_now(best - 1):
+            best -= 1  # back to the segment's first waypoint, the tool as it is
         self._phases = self.phases()  # fresh callables: the goals are computed again when each phase starts
         self._k = best - 1
         return best
