@@ -299,3 +299,26 @@ def test_the_drill_expert_taking_over_with_the_drill_in_hand_keeps_it():
             break
     assert task.is_success()
     task.close()
+
+
+def test_an_expert_taking_over_an_empty_grasp_opens_and_grasps_again():
+    """A policy that closed the gripper beside the cube (nothing in its fingers): `resume` does not lift the empty
+    gripper — the closed phases' posture is what the tool shows, but the fingers reached their command, which an
+    object in them prevents — it opens, grasps the cube and lifts it."""
+    task = collect.make_task("lift", "gripper", collect.TaskConfig(render=False))
+    task.reset(seed=4)
+    cube, _ = task.body_pose("cube")
+    _, rot = task.tcp_pose()
+    for _ in range(20):  # to 4 cm beside the cube at its height, then shut
+        task.step(task.pose_action(cube + [0.0, 0.04, 0.01], rot, task.tool_high))
+    for _ in range(10):
+        task.step(task.pose_action(cube + [0.0, 0.04, 0.01], rot, task.tool_low))
+    assert task.agent_pos()[-1] < 0.002  # closed on nothing
+    resumed = task.make_expert()
+    assert resumed.resume() <= 1  # an open-gripper phase: the approach or the descent
+    for _ in range(80):
+        task.step(resumed.act())
+        if resumed.done:
+            break
+    assert task.is_success()
+    task.close()

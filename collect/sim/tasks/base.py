@@ -555,7 +555,8 @@ class WaypointExpert(Expert):
     def resume(self, tolerance: float = 0.03, start: np.ndarray | None = None) -> int:
         """Take over from the current state, mid-episode: plan the phases from the scene as it is now and continue at
         the phase whose path the TCP is nearest (the segment into that phase's goal, with the tool open or closed as
-        that phase wants it), so a held object is not let go and a reached pose not redone. ``start`` is where the
+        that phase wants it), so a held object is not let go and a reached pose not redone; a tool closed on nothing
+        opens and grasps again. ``start`` is where the
         episode's TCP began (the plan's first point; default: where it is now). A TCP further than ``tolerance`` m
         from that path first goes back to the segment's first waypoint (the phase before: e.g. the approach pose
         above the object) rather than cutting across to the path near the object. Returns the phase it continues
@@ -574,8 +575,18 @@ class WaypointExpert(Expert):
         postures = [unit(g[2]) for g in goals]
         now = postures[int(np.argmin([np.linalg.norm(q - unit(tool)) for q in postures]))]
 
+        def rms(a: np.ndarray, b: np.ndarray) -> float:
+            return float(np.sqrt(np.mean((a - b) ** 2)))
+
         def as_now(k: int) -> bool:  # phase k wants the tool as it is now
-            return float(np.sqrt(np.mean((postures[k] - now) ** 2))) < 0.05
+            return rms(postures[k], now) < 0.05
+
+        # a grasp that closed on nothing: the fingers reached their command (an object in them stops them short:
+        # 0.09-0.55 of the range on the built-in tasks, against under 0.015 while they move freely), so the grasp
+        # starts again with the tool as the first phase wants it instead of lifting an empty hand
+        measured = unit(self.task.agent_pos()[-len(lo):])
+        if not as_now(0) and rms(measured, unit(tool)) < 0.03:
+            now = postures[0]
 
         points = [np.asarray(start, float) if start is not None else self._start[0]] + [np.asarray(g[0], float)
                                                                                         for g in goals]
