@@ -251,11 +251,12 @@ class ExpertOperator(Operator):
         if step == 0:
             self._off, self._trail, self._origin = 0, [], self.task.tcp_pose()[0].copy()
             self._plan = self.plan_path()
-        dev = self.deviation() if self.rule.distance > 0 else 0.0
-        self._off = self._off + 1 if self.rule.distance > 0 and dev > self.rule.distance else 0
-        if self.rule.distance > 0 and self._off >= self.rule.patience:
-            self.reason = f"{dev * 100:.1f} cm off the expert's plan for {self._off} steps"
-            return ["toggle"]
+        if self.rule.distance > 0:  # the distance rule (0: off, and the plan is not measured)
+            dev = self.deviation()
+            self._off = self._off + 1 if dev > self.rule.distance else 0
+            if self._off >= self.rule.patience:
+                self.reason = f"{dev * 100:.1f} cm off the expert's plan for {self._off} steps"
+                return ["toggle"]
         self._trail.append(np.concatenate([self.task.tcp_pose()[0], np.atleast_1d(state.tool)]))
         n = self.rule.stuck_steps
         if n > 0 and len(self._trail) > n and not self.task.is_success():

@@ -185,6 +185,17 @@ def test_pour_expert_sets_the_bowl_down_away_from_where_it_picked_it_up():
         assert not near_pickup[first_leave:].any(), "the expert came back to the pick-up spot"
 
 
+def _drive(task, expert, steps: int, check=None) -> None:
+    """Step ``task`` with ``expert``'s actions until it is done (at most ``steps``), checking each action."""
+    for _ in range(steps):
+        action = expert.act()
+        if check is not None:
+            check(action)
+        task.step(action)
+        if expert.done:
+            break
+
+
 def test_the_expert_takes_over_from_any_state_mid_episode():
     """`WaypointExpert.resume` continues at the phase the robot is on: from the start it begins at the first phase;
     with the cube grasped it does not let go; either way the task ends solved."""
@@ -198,12 +209,10 @@ def test_the_expert_takes_over_from_any_state_mid_episode():
     resumed = task.make_expert()
     k = resumed.resume()
     assert k >= 2, k  # a closed-tool phase at the grasp: the grasp is kept
-    for _ in range(40):
-        action = resumed.act()
-        assert action[6] < 0.5 * (task.tool_low[0] + task.tool_high[0])  # never opens
-        task.step(action)
-        if resumed.done:
-            break
+    def never_opens(action):
+        assert action[6] < 0.5 * (task.tool_low[0] + task.tool_high[0])
+
+    _drive(task, resumed, 40, never_opens)
     assert task.is_success()
     task.close()
 
@@ -290,13 +299,11 @@ def test_the_drill_expert_taking_over_with_the_drill_in_hand_keeps_it():
     resumed = task.make_expert()
     assert resumed.resume() >= 2  # a closed-hand phase, not the approach (0) or the descent (1) on the same line
     opened = np.asarray(expert._phases[0]()[2], float)
-    for _ in range(80):
-        action = resumed.act()
+    def stays_closed(action):
         hand = action[-len(lo):]
         assert np.linalg.norm((hand - closed) / (hi - lo)) < np.linalg.norm((hand - opened) / (hi - lo))
-        task.step(action)
-        if resumed.done:
-            break
+
+    _drive(task, resumed, 80, stays_closed)
     assert task.is_success()
     task.close()
 
@@ -316,9 +323,6 @@ def test_an_expert_taking_over_an_empty_grasp_opens_and_grasps_again():
     assert task.agent_pos()[-1] < 0.002  # closed on nothing
     resumed = task.make_expert()
     assert resumed.resume() <= 1  # an open-gripper phase: the approach or the descent
-    for _ in range(80):
-        task.step(resumed.act())
-        if resumed.done:
-            break
+    _drive(task, resumed, 80)
     assert task.is_success()
     task.close()
