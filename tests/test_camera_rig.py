@@ -261,18 +261,17 @@ def test_a_policy_trained_on_two_real_cameras_is_deployed_with_both(tmp_path, ca
     ds = open_dataset(demo)
     assert [c["device"] for c in ds.attrs["cameras"]] == [f"realsense:{s}" for s in serials]
     run = tmp_path / "run"
-    r = subprocess.run([str(BIN / "dp3-train"), str(demo), "--out", str(run), "--steps", "2", "--batch-size", "8",
-                        "--eval-episodes", "0", "--device", "cpu"], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
+    from dp3_toolkit.policy.cli import train_main
+    from dp3_toolkit.policy.deploy_cli import main as deploy_main
 
-    def deploy(*args):
-        return subprocess.run([str(BIN / "dp3-deploy"), str(run / "latest.pt"), "--robot", "sim", "--episodes", "1",
-                               "--max-steps", "6", "--no-browser", "--device", "cpu", *map(str, args)],
-                              capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
-
+    # training and deployment in this process (test_train and test_deploy run their console scripts)
+    assert train_main([str(demo), "--out", str(run), "--steps", "2", "--batch-size", "8", "--eval-episodes", "0",
+                       "--device", "cpu"]) == 0
     out = tmp_path / "rollouts.zarr"
-    p = deploy(*cams, *calib, "--record", out)
-    assert p.returncode == 0, p.stdout + p.stderr
+    assert deploy_main([str(run / "latest.pt"), "--robot", "sim", "--episodes", "1", "--max-steps", "6",
+                        "--no-browser", "--device", "cpu", *cams, *calib, "--record", str(out)]) == 0, \
+        capsys.readouterr().err
+    capsys.readouterr()
     got = open_dataset(out)
     ep = got.episode(0)
     assert len(ep["action"]) == 6 and ep["depth_cam1"].shape == ep["depth"].shape and (ep["camera_skew"] <= 0.05).all()
@@ -287,8 +286,6 @@ def test_a_policy_trained_on_two_real_cameras_is_deployed_with_both(tmp_path, ca
             np.testing.assert_array_equal(ep["depth_cam1"][i], fb.depth)
             np.testing.assert_array_equal(ep["point_cloud"][i], fused_cloud([fa, fb], proc))
     # what the policy was not trained on is refused before the robot moves, one error each
-    from dp3_toolkit.policy.deploy_cli import main as deploy_main
-
     for args, message in (((*cams[:2], "--calibration", cals[0]), "trained on the fused clouds of 2 camera(s)"),
                           ((*cams, "--calibration", cals[0]), "needs 2 --calibration files"),
                           ((*cams[2:], *cams[:2], *calib[2:], *calib[:2]), "another order than the training data's"),

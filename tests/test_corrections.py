@@ -156,13 +156,13 @@ def test_corrections_are_counted_shown_and_read_by_the_official_loader(correctio
 
 
 def test_dp3_train_on_demos_and_corrections_all_or_human_windows(lift_demos, corrections, tmp_path):
+    from dp3_toolkit.policy.cli import train_main
+
     runs = {}
-    for mode in ("all", "human"):
+    for mode in ("all", "human"):  # in this process: the console script trains in test_train
         run = tmp_path / mode
-        r = subprocess.run([str(BIN / "dp3-train"), str(lift_demos), str(corrections), "--out", str(run), "--steps",
-                            "2", "--batch-size", "16", "--eval-episodes", "0", "--train-on", mode],
-                           capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stderr
+        assert train_main([str(lift_demos), str(corrections), "--out", str(run), "--steps", "2", "--batch-size", "16",
+                           "--eval-episodes", "0", "--train-on", mode]) == 0
         runs[mode] = json.loads((run / "config.json").read_text())
     a, h = runs["all"]["train"], runs["human"]["train"]
     assert a["train_on"] == "all" and h["train_on"] == "human"
@@ -178,28 +178,34 @@ def test_dp3_train_on_demos_and_corrections_all_or_human_windows(lift_demos, cor
     assert h["human_frames"] == demos.n_frames + interventions.summary(corr)["human_frames"]
 
 
-def test_refusals(lift_run, lift_demos, corrections, tmp_path):
+def test_refusals(lift_run, lift_demos, corrections, tmp_path, capsys):
+    """Each refusal is one error and a non-zero exit before anything is written (run in this process: the
+    subprocess path of these commands is tested elsewhere)."""
     import shutil
 
     import zarr
+
+    from dp3_toolkit.policy.cli import train_main
+    from dp3_toolkit.policy.deploy_cli import main as deploy_main
+
+    def refused(main, args, message):
+        assert main(list(map(str, args))) == 1
+        err = capsys.readouterr().err
+        assert message in err and err.count("error:") == 1, err
 
     # rollouts the policy drove throughout hold no human window
     plain = tmp_path / "plain.zarr"
     shutil.copytree(corrections, plain)
     zarr.open_group(str(plain), mode="r+")["data"][interventions.KEY][:] = 0
-    r = subprocess.run([str(BIN / "dp3-train"), str(plain), "--out", str(tmp_path / "x"), "--steps", "1",
-                        "--eval-episodes", "0", "--train-on", "human", "--batch-size", "16"], capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 1 and "no window of H frames was produced by a human" in r.stderr, r.stderr
+    refused(train_main, [plain, "--out", tmp_path / "x", "--steps", "1", "--eval-episodes", "0", "--train-on", "human",
+                         "--batch-size", "16"], "no window of H frames was produced by a human")
     assert not (tmp_path / "x" / "latest.pt").exists()
     # a dataset of another layout (its state channels named otherwise) is refused with what differs
     other = tmp_path / "renamed.zarr"
     shutil.copytree(lift_demos, other)
     root = zarr.open_group(str(other), mode="r+")
     root.attrs["state_names"] = ["s" + n for n in root.attrs["state_names"]]
-    r = subprocess.run([str(BIN / "dp3-train"), str(lift_demos), str(other), "--out", str(tmp_path / "y"),
-                        "--eval-episodes", "0"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1 and "another layout" in r.stderr and "state_names" in r.stderr
+    refused(train_main, [lift_demos, other, "--out", tmp_path / "y", "--eval-episodes", "0"], "another layout")
     assert not (tmp_path / "y" / "latest.pt").exists()
     # a round asks for more corrections than the rollouts give: said, and what there is is recorded
     short = tmp_path / "short.zarr"
@@ -210,17 +216,10 @@ def test_refusals(lift_run, lift_demos, corrections, tmp_path):
     assert r.returncode == 0 and "only 1 of the 2 corrected rollouts asked for in 1 rollouts" in r.stdout, r.stdout
     assert open_dataset(short).n_episodes == 1
     # counting corrections needs someone who corrects
-    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--until-corrected", "2", "--no-browser"],
-                       capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
-    assert r.returncode == 1 and "give --takeover too" in r.stderr and r.stderr.count("error:") == 1, r.stderr
+    refused(deploy_main, [lift_run[1], "--until-corrected", "2", "--no-browser"], "give --takeover too")
     # a rule that cannot be met is refused before anything runs
-    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--takeover", "expert",
-                        "--intervene-stuck", "-1", "--no-browser"], capture_output=True, text=True, timeout=120,
-                       stdin=subprocess.DEVNULL)
-    assert r.returncode == 1 and "0 turns that rule off" in r.stderr and r.stderr.count("error:") == 1, r.stderr
+    refused(deploy_main, [lift_run[1], "--robot", "sim", "--takeover", "expert", "--intervene-stuck", "-1",
+                          "--no-browser"], "0 turns that rule off")
     # the expert reads the task in this process: not beside the real-time robot process
-    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--realtime", "--takeover",
-                        "expert", "--no-browser"], capture_output=True, text=True, timeout=120,
-                       stdin=subprocess.DEVNULL)
-    assert r.returncode == 1 and "without --realtime" in r.stderr and r.stderr.count("error:") == 1, r.stderr
-
+    refused(deploy_main, [lift_run[1], "--robot", "sim", "--realtime", "--takeover", "expert", "--no-browser"],
+            "without --realtime")

@@ -73,14 +73,15 @@ def test_deploy_refusals(checkpoint, tmp_path, capsys):
         RobotRunner(policy, hand, hand.camera(), hand.task.home_rotation, tick=hand.tick)
     hand.close()
 
-    def deploy(*args):
-        return subprocess.run([str(BIN / "dp3-deploy"), str(checkpoint), *map(str, args), "--device", "cpu"],
-                              capture_output=True, text=True, timeout=300, check=False)
+    from dp3_toolkit.policy.deploy_cli import main
 
-    p = deploy("--robot", "ur:127.0.0.1")
-    assert p.returncode == 1 and "a real robot needs a real camera" in p.stderr
-    p = deploy("--robot", "sim", "--camera", "realsense-file:/nowhere.db3")
-    assert p.returncode == 1 and "needs --calibration FILE" in p.stderr
+    def refused(*args, message):  # in this process; the kill test below checks the console script exits 1
+        assert main([str(checkpoint), *map(str, args), "--device", "cpu"]) == 1
+        err = capsys.readouterr().err
+        assert message in err and err.count("error:") == 1, err
+
+    refused("--robot", "ur:127.0.0.1", message="a real robot needs a real camera")
+    refused("--robot", "sim", "--camera", "realsense-file:/nowhere.db3", message="needs --calibration FILE")
     # A camera whose intrinsics are not the training data's: the recording's 64×48 stream against the sim's 84×84.
     from dp3_toolkit.collect.hardware.realsense import StreamIntrinsics
     from test_collect_camera import COLOR, make_recording
@@ -88,14 +89,10 @@ def test_deploy_refusals(checkpoint, tmp_path, capsys):
     rec = make_recording(tmp_path, 5)
     cal = Calibration("eye_to_hand", np.eye(4), StreamIntrinsics.from_rs(COLOR).K, np.zeros(5), 64, 48,
                       CharucoBoard(), {"hand_eye_mm": 0.1}, 10).save(tmp_path / "c.json")
-    p = deploy("--robot", "sim", "--camera", f"realsense-file:{rec}", "--calibration", cal)
-    assert p.returncode == 1 and "differ from the training data's" in p.stderr
-    p = deploy("--robot", "sim", "--record", tmp_path / "c.json")
-    assert p.returncode == 1 and "already exists" in p.stderr
-    from dp3_toolkit.policy.deploy_cli import main
-
-    assert main([str(checkpoint), "--threads", "0", "--device", "cpu"]) == 1
-    assert "--threads must be positive" in capsys.readouterr().err
+    refused("--robot", "sim", "--camera", f"realsense-file:{rec}", "--calibration", cal,
+            message="differ from the training data's")
+    refused("--robot", "sim", "--record", tmp_path / "c.json", message="already exists")
+    refused("--threads", "0", message="--threads must be positive")
 
 
 @pytest.mark.parametrize("keep", [False, True])
