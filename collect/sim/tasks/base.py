@@ -582,8 +582,8 @@ class WaypointExpert(Expert):
             return rms(postures[k], now) < 0.05
 
         # a grasp that closed on nothing: the fingers reached their command (an object in them stops them short:
-        # 0.09-0.55 of the range on the built-in tasks, against under 0.015 while they move freely), so the grasp
-        # starts again with the tool as the first phase wants it instead of lifting an empty hand
+        # 0.09-0.55 of the range on the built-in tasks, against under 0.001 with nothing in them, bench/stand_in.py),
+        # so the grasp starts again with the tool as the first phase wants it instead of lifting an empty hand
         measured = unit(self.task.agent_pos()[-len(lo):])
         if not as_now(0) and rms(measured, unit(tool)) < 0.03:
             now = postures[0]
