@@ -86,7 +86,7 @@ def main() -> None:
         h = "–" if r["holding"] is None else f"{r['holding'][0]:.3f}–{r['holding'][1]:.3f}"
         print(f"{name} ({r['robot']}): posture means {r['means']}, gap holding {h}, gap free ≤ {r['free_max']:.4f}",
               flush=True)
-    print(f"\n| task | robot | posture means | gap holding (min–max) | gap free (max) |\n|---|---|---|---|---|")
+    print("\n| task | robot | posture means | gap holding (min–max) | gap free (max) |\n|---|---|---|---|---|")
     for r in rows:
         h = "–" if r["holding"] is None else f"{r['holding'][0]:.3f}–{r['holding'][1]:.3f}"
         print(f"| {r['task']} | {r['robot']} | {', '.join(f'{m:.3f}' for m in r['means'])} | {h} | "

@@ -16,6 +16,7 @@ episode and keeps every saved one; a recorded device stream then ends the sessio
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -147,7 +148,8 @@ class LiveCollector:
             if st.recording:
                 self._handle("discard")
             elif self.writer.n_episodes:
-                remaining = self.writer.pop_episode()
+                with self._pause():
+                    remaining = self.writer.pop_episode()
                 st.saved = max(0, st.saved - 1)
                 st.episode = remaining
                 st.message = f"dropped episode {remaining}; record it again (B)"
@@ -167,6 +169,12 @@ class LiveCollector:
         else:
             self.target.command(command)
 
+    def _pause(self) -> contextlib.AbstractContextManager:
+        """Hold a robot behind the safety layer, its watchdog waiting, while the store is written (a simulated task
+        has neither)."""
+        pause = getattr(self.task, "pause_watchdog", None)
+        return pause() if pause is not None else contextlib.nullcontext()
+
     def _save(self, auto: bool) -> None:
         st = self.status
         if not st.recording or self.buffer is None or len(self.buffer) == 0:
@@ -184,9 +192,10 @@ class LiveCollector:
                 self.out(st.message)
             return
         frames = self.buffer.arrays()
-        idx = self.writer.add_episode(frames, seed=st.seed, success=st.success, source=self.source,
-                                      start_time=self.buffer.start_time, instruction=self.instruction,
-                                      duration=len(self.buffer) / self.task.config.control_hz)
+        with self._pause():  # however long the store takes to write
+            idx = self.writer.add_episode(frames, seed=st.seed, success=st.success, source=self.source,
+                                          start_time=self.buffer.start_time, instruction=self.instruction,
+                                          duration=len(self.buffer) / self.task.config.control_hz)
         if self.log:
             self.log.log_event(time.time(), "save", idx, st.seed, st.success)
         st.saved += 1

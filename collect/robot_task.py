@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any
 
@@ -138,14 +139,19 @@ class RobotTask:
         the session started (the operator re-arranges the objects)."""
         self.seed = seed
         self.steps = 0
-        if self.safe.stopped_by is not None:
-            self.safe.release()
-        if self.reset_scene is not None:
-            self.reset_scene(seed)
-            self.safe.stop()  # the next TCP step starts from the measured (reset) pose
-        else:
-            self._go_to_start()
-        return self.observe(), self._info()
+        with self.safe.pause_watchdog():  # however long the scene takes to re-place
+            if self.safe.stopped_by is not None:
+                self.safe.release()
+            if self.reset_scene is not None:
+                self.reset_scene(seed)
+                self.safe.stop()  # the next TCP step starts from the measured (reset) pose
+            else:
+                self._go_to_start()
+            return self.observe(), self._info()
+
+    def pause_watchdog(self) -> AbstractContextManager[None]:
+        """Hold the robot, the watchdog waiting, while the caller writes an episode or waits for the operator."""
+        return self.safe.pause_watchdog()
 
     def _go_to_start(self, timeout: float = 20.0) -> None:
         pos, rot, tool = self._start

@@ -83,6 +83,43 @@ def test_safety_clamps_the_workspace_rate_limits_jumps_and_clips_the_tool():
     robot.close()
 
 
+def test_a_paused_watchdog_holds_the_robot_while_the_caller_is_busy_and_watches_again_after():
+    """Opening cameras before the first command, saving an episode or waiting for the operator sends no command for
+    longer than the watchdog allows: before the first command and inside `pause_watchdog` (the robot held) the
+    watchdog does not latch; it watches again once commands flow, and an operator stop made during a pause stays in
+    force."""
+    inner = SimRobot("gripper", realtime=True)
+    robot = SafeRobot(inner, SafetyLimits(max_tcp_speed=0.3, watchdog=0.2))
+    try:
+        robot.start_watchdog()
+        time.sleep(0.5)  # setting up: nothing drives the robot yet
+        assert robot.stopped_by is None
+        start, R = robot.state().tcp_position, robot.state().tcp_rotation
+        goal = start + np.array([0.0, 0.3, -0.1])
+        for _ in range(3):
+            robot.command_tcp(goal, R)
+            time.sleep(0.05)
+        with robot.pause_watchdog():
+            time.sleep(0.3)  # the arm settles on its hold target
+            held = robot.state().tcp_position
+            time.sleep(0.5)  # 2.5 watchdog periods of silence
+            assert robot.stopped_by is None
+            assert np.linalg.norm(robot.state().tcp_position - held) < 1e-3  # held still meanwhile
+        robot.command_tcp(goal, R)  # accepted: the pause is over
+        deadline = time.monotonic() + 2.0
+        while robot.stopped_by is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert robot.stopped_by == "watchdog"  # silence after the pause is a fault again
+        robot.release()
+        with robot.pause_watchdog():
+            robot.emergency_stop()
+        assert robot.stopped_by == "operator" and robot.events["watchdog_paused"] == 2
+        with pytest.raises(RobotStopped, match="stopped by the operator"):
+            robot.command_tcp(goal, R)
+    finally:
+        robot.close()
+
+
 def test_watchdog_stops_a_silent_commander_within_one_period_and_latches():
     inner = SimRobot("gripper", realtime=True)  # physics runs on the wall clock, as a controller does
     robot = SafeRobot(inner, SafetyLimits(max_tcp_speed=0.3, watchdog=0.3))

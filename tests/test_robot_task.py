@@ -110,6 +110,36 @@ def test_safety_layer_clamps_what_teleop_records(tmp_path, process_robot):
     lc.handle("discard")
 
 
+def test_a_save_longer_than_the_watchdog_leaves_the_robot_held_not_stopped(tmp_path):
+    """Writing an episode and re-placing the scene send no command for as long as they take (a long episode, a slow
+    disk, a loaded machine: longer than the 0.5 s watchdog at times), and so does setting up before the first
+    command: the robot is held meanwhile, the watchdog does not latch, and the session goes on."""
+    robot = ProcessSimRobot("gripper", "lift", CFG, seed=5)
+    crop = CropBox(*map(tuple, robot.crop))
+    safe = SafeRobot(robot, SafetyLimits(workspace=(crop.low, crop.high), period=0.1, watchdog=0.3))
+    task = RobotTask("lift", safe, robot.camera(), crop=crop, num_points=256, robot_name="gripper",
+                     home_rotation=robot.home_rotation, reset_scene=robot.reset, detector=robot.is_success,
+                     max_steps=robot.max_steps, extra_metadata=robot.task_metadata)
+    try:
+        safe.start_watchdog()
+        lines: list[str] = []
+        lc = LiveCollector(task, DatasetWriter.create(tmp_path / "w.zarr", dataset_metadata(task)), None,
+                           first_seed=5, port=None, keep_failures=True, out=lines.append)
+        time.sleep(0.6)  # setting up (a browser view, a camera): nothing drives the robot yet
+        for episode in range(2):
+            lc.handle("start")
+            lc.key("u", nudge=True)
+            _run_ticks(lc, 5)
+            lc.handle("save")
+            assert lines[-1].startswith(f"saved episode {episode}"), lines
+            time.sleep(0.6)  # as if writing had taken twice the watchdog's period
+        assert safe.stopped_by is None and safe.events["stop:watchdog"] == 0
+        assert safe.events["watchdog_paused"] >= 4  # each save's write and scene reset
+        assert open_dataset(tmp_path / "w.zarr").n_episodes == 2
+    finally:
+        task.close()
+
+
 def test_without_a_detector_saving_is_the_operators_verdict(tmp_path, process_robot, monkeypatch):
     """Hardware has no success detector: Enter saves the episode as successful; the status line says so; reset
     drives the arm back to where the session started."""

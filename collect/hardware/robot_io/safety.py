@@ -6,8 +6,10 @@ watchdog and an operator stop.
   policy's output becomes a bounded motion, not a lunge.
 - Joint targets move at most ``max_joint_step`` rad per command from the last commanded (or measured) ones.
 - Tool targets are clipped to ``tool_low``…``tool_high`` (default: the robot's own tool range).
-- The watchdog (`start_watchdog`) stops the robot when no command has arrived for ``watchdog`` seconds — a crashed
-  or hung policy must not leave the arm moving — and latches: further commands are refused until `release`.
+- The watchdog (`start_watchdog`) stops the robot when no command has arrived for ``watchdog`` seconds while it is
+  being driven — a crashed or hung policy must not leave the arm moving — and latches: further commands are refused
+  until `release`. A robot held by `stop` is not being driven; `pause_watchdog` holds it while the caller is busy on
+  purpose (saving an episode, resetting the scene, asking the operator), however long that takes.
 - `emergency_stop` (the operator's key, in the terminal or the browser) stops and latches the same way.
 
 Limits are checked when built; every clamp is counted in ``events`` so a deployment log shows what was limited.
@@ -15,10 +17,12 @@ Limits are checked when built; every clamp is counted in ``events`` so a deploym
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,6 +73,8 @@ class SafeRobot(RobotInterface):
         self._lock = threading.RLock()
         self._watch: threading.Thread | None = None
         self._watching = threading.Event()
+        self._pauses = 0  # open pause_watchdog() blocks
+        self._driving = False  # commands have arrived since the last stop: what the watchdog watches
 
     # ---- commands --------------------------------------------------------------------------------------------
     def _admit(self) -> None:
@@ -76,6 +82,7 @@ class SafeRobot(RobotInterface):
             raise RobotStopped(f"the robot was stopped by the {self.stopped_by}; call release() (or restart) to "
                                f"command it again")
         self._last_command = time.monotonic()
+        self._driving = True
 
     def command_tcp(self, position: np.ndarray, rotation: np.ndarray) -> None:
         L = self.limits
@@ -132,9 +139,11 @@ class SafeRobot(RobotInterface):
 
     # ---- stopping ----------------------------------------------------------------------------------------------
     def stop(self) -> None:
+        """Hold the robot where it is; the watchdog waits for the next command (a held robot is not left moving)."""
         with self._lock:
             self.inner.stop()
             self._tcp = self._q = None
+            self._driving = False
 
     def emergency_stop(self, by: str = "operator") -> None:
         """Stop now and refuse further commands until `release`."""
@@ -143,6 +152,7 @@ class SafeRobot(RobotInterface):
             self.events[f"stop:{by}"] += 1
             self.inner.stop()
             self._tcp = self._q = None
+            self._driving = False
 
     def release(self) -> None:
         """Accept commands again after a stop (the next TCP step starts from the measured pose)."""
@@ -150,8 +160,27 @@ class SafeRobot(RobotInterface):
             self.stopped_by = None
             self._last_command = time.monotonic()
 
+    @contextlib.contextmanager
+    def pause_watchdog(self) -> Iterator[None]:
+        """Stop the robot and let the watchdog wait while the caller is busy on purpose (writing an episode,
+        resetting the scene, waiting for the operator's answer). Commands sent meanwhile are still admitted (a reset
+        drives the arm home), and an operator stop stays in force. On leaving, the watchdog counts from now and the
+        next TCP step starts from the measured pose."""
+        with self._lock:
+            self._pauses += 1
+            self.events["watchdog_paused"] += 1
+            self.stop()
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._pauses -= 1
+                self._last_command = time.monotonic()
+
     def start_watchdog(self) -> None:
-        """Stop the robot whenever ``limits.watchdog`` seconds pass without a command."""
+        """Stop the robot whenever ``limits.watchdog`` seconds pass without a command while it is being driven
+        (from its first command after a start or a stop: setting up cameras or a view before the first command, or
+        holding the robot with `stop`, is not a silent commander)."""
         if self._watch is not None:
             return
         self._watching.set()
@@ -162,8 +191,10 @@ class SafeRobot(RobotInterface):
     def _watchdog(self) -> None:
         tick = min(0.01, self.limits.watchdog / 10)
         while self._watching.is_set():
-            if self.stopped_by is None and time.monotonic() - self._last_command > self.limits.watchdog:
-                self.emergency_stop("watchdog")
+            with self._lock:  # not while a pause begins or ends
+                if self.stopped_by is None and self._driving and not self._pauses and \
+                        time.monotonic() - self._last_command > self.limits.watchdog:
+                    self.emergency_stop("watchdog")
             time.sleep(tick)
 
     # ---- passthrough -----------------------------------------------------------------------------------------
