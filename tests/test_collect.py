@@ -29,6 +29,18 @@ def run(*args, timeout=300):
     return subprocess.run([COLLECT, *args], capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
 
 
+def refused_here(capsys, *args: str) -> str:
+    """dp3-collect's entry point in this interpreter (no start-up of a new one) on input it must refuse: exit
+    status 1 and one error line, which it returns."""
+    from dp3_toolkit.collect.cli import main
+
+    capsys.readouterr()
+    assert main(list(args)) == 1, args
+    err = capsys.readouterr().err
+    assert err.count("dp3-collect: error:") == 1, (args, err)
+    return err
+
+
 def test_scripted_collection_end_to_end(tmp_path):
     out = tmp_path / "lift.zarr"
     r = run("--robot", "gripper", "--source", "scripted", "--episodes", "3", "--scenes", "sequential", "--out", str(out))
@@ -229,7 +241,7 @@ def test_allegro_scripted_drill(tmp_path):
     assert ds.data["state"].shape[1] == 22 and ds.data["point_cloud"].shape[1] == 512
 
 
-def test_bad_input_gives_one_clear_error(tmp_path):
+def test_bad_input_gives_one_clear_error(tmp_path, capsys):
     cases = [
         (["--robot", "ur5"], "unknown robot 'ur5'"),
         (["--task", "stack"], "unknown task 'stack'"),
@@ -239,22 +251,19 @@ def test_bad_input_gives_one_clear_error(tmp_path):
         (["--source", "scripted", "--width", "0"], "camera width must be a positive integer"),
     ]
     for args, msg in cases:
-        r = run(*args, "--out", str(tmp_path / "x.zarr"))
-        assert r.returncode == 1, (args, r.stderr)
-        assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert msg in refused_here(capsys, *args, "--out", str(tmp_path / "x.zarr")), args
     hand_cases = [
         (["--robot", "allegro", "--hand-source", "kinect:0"], "unknown hand source 'kinect:0'"),
         (["--robot", "allegro", "--hand-source", f"file:{tmp_path / 'none.npz'}"], "does not exist"),
         (["--robot", "allegro", "--source", "scripted", "--hand-source", "webcam:0"], "needs --source hand"),
     ]
     for args, msg in hand_cases:
-        r = run(*args, "--no-browser", "--out", str(tmp_path / "y.zarr"))
-        assert r.returncode == 1 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert msg in refused_here(capsys, *args, "--no-browser", "--out", str(tmp_path / "y.zarr")), args
         assert not (tmp_path / "y.zarr").exists()  # refused before anything was created
     (tmp_path / "notzarr").mkdir()
     (tmp_path / "notzarr" / "file.txt").write_text("hello")
-    r = run("--source", "scripted", "--episodes", "1", "--out", str(tmp_path / "notzarr"))
-    assert r.returncode == 1 and "not a zarr dataset" in r.stderr
+    r = run("--source", "scripted", "--episodes", "1", "--out", str(tmp_path / "notzarr"))  # the console script
+    assert r.returncode == 1 and "not a zarr dataset" in r.stderr and "Traceback" not in r.stderr
     assert (tmp_path / "notzarr" / "file.txt").read_text() == "hello"
 
 

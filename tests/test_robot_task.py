@@ -256,8 +256,8 @@ def test_dp3_collect_robot_sim_over_ssh_shows_a_live_status_line(tmp_path):
     assert z[-1] - z[0] > 0.015  # two key presses, 1 cm each
 
 
-def test_interface_refusals_change_nothing(tmp_path):
-    from tests.test_collect import run
+def test_interface_refusals_change_nothing(tmp_path, capsys):
+    from tests.test_collect import refused_here
 
     calib = tmp_path / "c.json"
     calib.write_text("{}")
@@ -272,6 +272,5 @@ def test_interface_refusals_change_nothing(tmp_path):
         (["--robot", "sim:allegro", "--hand-source", "webcam:0"], "for the Allegro hand use the in-process task"),
     ]
     for args, msg in cases:
-        r = run(*args, "--no-browser", "--out", str(tmp_path / "x.zarr"))
-        assert r.returncode == 1 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert msg in refused_here(capsys, *args, "--no-browser", "--out", str(tmp_path / "x.zarr")), args
         assert not (tmp_path / "x.zarr").exists()
