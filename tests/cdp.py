@@ -76,9 +76,20 @@ class Browser:
                     raise RuntimeError(f"{method}: {msg['error']}")
                 return msg.get("result", {})
 
-    def open(self, url: str, wait: float = 8.0) -> None:
+    def open(self, url: str, wait: float = 8.0, until: str | None = None) -> None:
+        """Navigate to ``url``; then wait ``wait`` s, or with ``until`` until that text is on the page (the app has
+        connected and drawn its panel; at most ``wait`` s, then an error) and half a second more for the rest of
+        the app's first messages (its hotkeys)."""
         self.call("Page.navigate", url=url)
-        time.sleep(wait)
+        if until is None:
+            time.sleep(wait)
+            return
+        deadline = time.monotonic() + wait
+        while not self.evaluate(f"!!document.body && document.body.innerText.includes({json.dumps(until)})"):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{url} did not show {until!r} within {wait:.0f} s")
+            time.sleep(0.2)
+        time.sleep(0.5)
 
     def key(self, name: str) -> None:
         """Press and release one key: a letter, a digit, 'space' or 'enter'."""

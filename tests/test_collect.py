@@ -346,9 +346,9 @@ def test_browser_hotkeys_and_buttons_through_headless_chromium(tmp_path):
             url = line.split()[-1]
             break
     assert url
-    browser = Browser()
+    browser = Browser(640, 400)  # a small window: SwiftShader draws every frame on the CPU
     try:
-        browser.open(url, wait=10)
+        browser.open(url, wait=60, until="Keys")
         shot = browser.screenshot()
         assert shot.std() > 5  # the page rendered something
         browser.key("B")

@@ -156,7 +156,7 @@ def test_operator_stop_from_the_browser_view(checkpoint):
             " if (b) b.click(); return !!b; })()")
 
     try:
-        browser.open(view.url, wait=8)
+        browser.open(view.url, wait=60, until="STOP")
         threading.Thread(target=operator, daemon=True).start()
         with pytest.raises(RolloutInterrupted, match="stopped by the operator") as info:
             runner.run_episode(300, seed=0)

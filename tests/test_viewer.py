@@ -86,7 +86,7 @@ def test_page_renders_cloud_and_panel_in_headless_chromium(recorded, tmp_path):
         viewer.point_size.value = 0.02
         viewer.show_robot.value = False
         viewer._set_visibility()
-        browser.open(url, wait=10)
+        browser.open(url, wait=60, until="Keys")
         for _ in range(3):
             browser.key("N")
             time.sleep(0.3)
