@@ -64,7 +64,8 @@ def test_fast_training_paths_follow_the_plain_training_trajectory():
     """Short-sequence kernels and the winners-only max-pool backward under training: 25 AdamW steps from the same
     weights on the same batches and noise end at the same weights as the plain convolutions and full max-pool."""
     torch.manual_seed(0)
-    base = DP3Policy(PolicyConfig(state_dim=7, action_dim=7, num_points=64))
+    # a narrower UNet than the default: the fast paths act on the sequence length and the point count, not the width
+    base = DP3Policy(PolicyConfig(state_dim=7, action_dim=7, num_points=64, down_dims=(64, 128, 256)))
     rng = np.random.default_rng(0)
     base.normalizer.fit({"action": rng.normal(size=(50, 7)), "agent_pos": rng.normal(size=(50, 7)),
                          "point_cloud": rng.uniform(-1, 1, (50, 3))})
