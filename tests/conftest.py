@@ -9,6 +9,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+# Several pytest-xdist workers share the cores: each worker's torch (and every command it starts, which inherits the
+# variable) gets its share of them instead of one thread per core — with four OpenMP threads on two cores the
+# threads spin waiting for descheduled peers (tests/test_train.py and test_policy_model.py: 132 s → 84 s with a
+# training running beside them). Before anything imports torch.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _WORKERS > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // _WORKERS)))
+
 import pytest
 
 from dp3_toolkit import collect  # noqa: F401  (chooses the headless GL backend before anything imports mujoco)

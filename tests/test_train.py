@@ -353,9 +353,10 @@ def test_yaw_augmentation_is_on_by_default_only_where_demonstrations_turn_the_to
 
 def test_mixed_precision_trains_with_fp32_master_weights(lift, tmp_path):
     common = dict(target_steps=1, batch_size=16, eval_episodes=0, device="cpu")
+    narrow = {"down_dims": (64, 128, 256)}  # what autocast and the scaler do does not depend on the UNet's width
     first = {}
     for prec in ("fp32", "bf16", "fp16"):
-        s = train(str(lift), tmp_path / prec, cfg=TrainConfig(**common, precision=prec), progress=False)
+        s = train(str(lift), tmp_path / prec, narrow, cfg=TrainConfig(**common, precision=prec), progress=False)
         first[prec] = s["final_loss"]
         ck = load_checkpoint(tmp_path / prec / "latest.pt")
         assert ck["train_config"]["precision"] == prec
@@ -365,4 +366,4 @@ def test_mixed_precision_trains_with_fp32_master_weights(lift, tmp_path):
         assert first[prec] != first["fp32"]
         assert first[prec] == pytest.approx(first["fp32"], rel=0.05)
     with pytest.raises(TrainingError, match="--precision fp8"):
-        train(str(lift), tmp_path / "bad", cfg=TrainConfig(**common, precision="fp8"), progress=False)
+        train(str(lift), tmp_path / "bad", narrow, cfg=TrainConfig(**common, precision="fp8"), progress=False)
