@@ -5,8 +5,11 @@ calibration and a recording that ends too early are refused."""
 
 from __future__ import annotations
 
+import atexit
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +34,20 @@ def camera_to_base() -> np.ndarray:
     return T
 
 
+_RECORDINGS: dict[tuple[int, str], Path] = {}  # written once per test process (each takes 1/30 s per frame)
+
+
 def make_recording(tmp_path: Path, frames: int, serial: str = "123456789012") -> Path:
+    """A RealSense recording of a tilted board in ``tmp_path`` (a copy of the one this process wrote first)."""
+    key = (frames, serial)
+    if key not in _RECORDINGS:
+        folder = Path(tempfile.mkdtemp(prefix="dp3-rs-recording-"))
+        atexit.register(shutil.rmtree, folder, True)
+        _RECORDINGS[key] = _write_board(folder, frames, serial)
+    return Path(shutil.copyfile(_RECORDINGS[key], tmp_path / "table.db3"))
+
+
+def _write_board(tmp_path: Path, frames: int, serial: str) -> Path:
     d = StreamIntrinsics.from_rs(DEPTH)
     z = 0.75 / (rays(d) @ np.array([0.0, 0.3, 1.0]) / np.linalg.norm([0.0, 0.3, 1.0]))  # a tilted board
     raw = np.repeat(np.round(z / 0.001).astype(np.uint16)[None], frames, axis=0)
