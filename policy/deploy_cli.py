@@ -234,10 +234,9 @@ def _run(args: argparse.Namespace) -> int:
                     episodes.append((seed, False, exc.partial.frames))
                 break
             success = out.success
-            if success is None:  # the operator's verdict, the robot held and its watchdog waiting meanwhile
-                with robot.pause_watchdog() if isinstance(robot, SafeRobot) else contextlib.nullcontext():
-                    robot.stop()
-                    success = input(f"rollout {k}: did it succeed? [y/n] ").strip().lower().startswith("y")
+            if success is None:  # the operator's verdict; a held robot is not watched, however long it takes
+                robot.stop()
+                success = input(f"rollout {k}: did it succeed? [y/n] ").strip().lower().startswith("y")
             t = out.timing.summary(runner.period)
             results.append({"seed": seed, "success": bool(success), "steps": out.steps, "takeovers": out.takeovers,
                             "human_steps": out.human_steps, **t})
