@@ -8,7 +8,9 @@
 # late) until 10 rollouts needed it (`--until-corrected 10`, at most ROLLOUTS=60 rollouts: the operator watches the
 # policy and corrects where it fails; rollouts it solved alone cost no human frame) and record them → dp3-train on
 # the demos and every round's rollouts with --train-on human (HG-DAgger: only the operator's actions are learned)
-# → dp3-eval on the same 20 scenes. The
+# → dp3-eval on the same 20 scenes. The stand-in gives up on a scene its correction would not finish (checked in
+# a copy of the simulation; --intervene-always in DP3_DEPLOY_ARGS turns that off), and a correction that failed
+# all the same is deleted from the round before training; its frames still count as the operator's. The
 # control: as many human frames as the rounds' takeovers hold, as fresh scripted demos (whole episodes from new
 # scenes, until their frames reach that count) → dp3-train on the 10 demos plus those → dp3-eval. One table row per
 # run: success, human frames beyond the 10 demos, and success gained per 100 human frames.
@@ -54,8 +56,22 @@ for t in "${tasks[@]}"; do
       --episodes "$rollouts" --until-corrected 10 --seed $((100000 * seed + 50000 + 1000 * r)) --takeover expert \
       --record "$d/corrections$r.zarr" --no-browser ${DP3_DEPLOY_ARGS:-} < /dev/null > "$d/deploy$r.log" 2>&1
     grep -a "^takeovers:" "$d/deploy$r.log" | sed "s/^/  round $r: /"
+    # the operator's frames this round, counted before any failed correction is left out (they cost human time)
+    [[ -e "$d/corrections$r.spent" ]] || frames "$d/corrections$r.zarr" > "$d/corrections$r.spent"
+    # a correction that did not solve the task is left out of the round, as an operator discards one
+    failed=$("$bin/python" -c "
+import sys
+from dp3_toolkit.dataset.store import open_dataset
+ds = open_dataset(sys.argv[1])
+print(' '.join(str(e.index) for e in ds.episodes() if e.source == 'policy-corrected' and not e.success))" \
+      "$d/corrections$r.zarr")
+    if [[ -n "$failed" ]]; then
+      # shellcheck disable=SC2086
+      "$bin/dp3-dataset" delete "$d/corrections$r.zarr" $failed --yes --no-backup > "$d/delete$r.log" 2>&1
+      echo "  round $r: failed correction(s) left out: episode(s) $failed"
+    fi
     sets+=("$d/corrections$r.zarr")
-    human=$((human + $(frames "$d/corrections$r.zarr")))
+    human=$((human + $(cat "$d/corrections$r.spent")))
     # shellcheck disable=SC2086
     have "$d/run$r/latest.pt" || "$bin/dp3-train" "${sets[@]}" --train-on human --out "$d/run$r" --eval-episodes 0 \
       --seed "$seed" ${DP3_TRAIN_ARGS:-} > "$d/run$r.log" 2>&1

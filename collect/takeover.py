@@ -195,18 +195,24 @@ class InterventionRule:
     through its waypoints, planned at the rollout's start) for ``patience`` consecutive steps; the TCP moving less
     than ``stuck_distance`` m over the last ``stuck_steps`` steps with the task unsolved (no progress); or the task
     not solved after ``stall`` × the episode's steps. ``distance=0`` or ``stuck_steps=0`` turns that rule off (an
-    operator who steps in only when the policy stalls)."""
+    operator who steps in only when the policy stalls). With ``give_up`` the operator first plays its correction
+    out in a copy of the simulation and, where its plan would not finish the scene (the policy knocked the target
+    off its stand, say), leaves the rollout to the policy instead of recording a failed correction — what an
+    operator who sees the scene is past saving does."""
 
     distance: float = 0.04
     patience: int = 3
     stuck_distance: float = 0.01
     stuck_steps: int = 15
     stall: float = 0.9
+    give_up: bool = True
 
 
 class ExpertOperator(Operator):
     """The task's scripted expert standing in for the operator (simulation): it takes over when the rule fires and
-    drives to the end of the rollout, restarted from the state it finds."""
+    drives to the end of the rollout, restarted from the state it finds — unless (``rule.give_up``) its correction,
+    played out first in a snapshot of the simulation, would not solve the task within the rollout's budget: then
+    it gives up (`gave_up`) and watches no more that rollout."""
 
     name = "expert"
 
@@ -222,6 +228,7 @@ class ExpertOperator(Operator):
         self._origin: np.ndarray | None = None  # where this rollout's TCP began
         self._plan: np.ndarray | None = None  # the expert's waypoints as planned at the rollout's start
         self.reason = ""
+        self.gave_up = False  # this rollout: the rule fired, but the expert's correction would not have finished
 
     def plan_path(self) -> np.ndarray:
         """The expert's waypoints planned from the current scene, from the TCP's episode start."""
@@ -244,13 +251,37 @@ class ExpertOperator(Operator):
         t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
         return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
 
+    def can_finish(self) -> bool:
+        """Whether the expert, taking over now, solves the task within the rollout's budget: its correction played
+        out in a snapshot of the simulation (bit for bit what taking over would do), then the state put back."""
+        snap = self.task.snapshot()
+        try:
+            probe = self.task.make_expert()
+            resume = getattr(probe, "resume", None)
+            resume(start=self._origin) if resume is not None else probe.reset()
+            for _ in range(self.max_steps):
+                self.task.apply(probe.act())
+                if self.task.is_success():
+                    return True
+            return False
+        finally:
+            self.task.restore(snap)
+
     def requests(self, state: Any, step: int) -> list[str]:
         out = super().requests(state, step)
-        if self._driving or out:
+        if self._driving or out or self.gave_up:
             return out
         if step == 0:
             self._off, self._trail, self._origin = 0, [], self.task.tcp_pose()[0].copy()
             self._plan = self.plan_path()
+        wants = self._rule_fires(state, step)
+        if wants and self.rule.give_up and not self.can_finish():
+            self.gave_up = True
+            self.reason = f"gave up ({self.reason}): its correction would not finish this scene"
+            return []
+        return wants
+
+    def _rule_fires(self, state: Any, step: int) -> list[str]:
         if self.rule.distance > 0:  # the distance rule (0: off, and the plan is not measured)
             dev = self.deviation()
             self._off = self._off + 1 if dev > self.rule.distance else 0
@@ -288,6 +319,7 @@ class ExpertOperator(Operator):
     def reset(self) -> None:
         """A new rollout."""
         self._driving, self._off, self._trail, self._origin, self._plan, self.reason = False, 0, [], None, None, ""
+        self.gave_up = False
 
     def status_text(self) -> str:
         return f"expert ({self.reason})" if self.reason else "expert"

@@ -82,6 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "with the task unsolved (default 15; 0: never)")
     tk.add_argument("--intervene-stall", type=float, default=0.9, metavar="F",
                     help="expert: also step in when the task is not solved after F of the steps (default 0.9)")
+    tk.add_argument("--intervene-always", action="store_true",
+                    help="expert: step in whenever the rule fires; by default the expert first plays its correction "
+                         "out in a copy of the simulation and gives up on a scene it would not finish (as an "
+                         "operator leaves a rollout that is past saving), so no failed correction is recorded")
     tk.add_argument("--until-corrected", type=int, metavar="N",
                     help="stop once N rollouts needed the operator (a round of N corrections); --episodes is then "
                          "the most rollouts to run. Rollouts the policy solved alone are recorded too (policy "
@@ -238,15 +242,17 @@ def _run(args: argparse.Namespace) -> int:
                 robot.stop()
                 success = input(f"rollout {k}: did it succeed? [y/n] ").strip().lower().startswith("y")
             t = out.timing.summary(runner.period)
+            gave_up = bool(getattr(operator, "gave_up", False))
             results.append({"seed": seed, "success": bool(success), "steps": out.steps, "takeovers": out.takeovers,
-                            "human_steps": out.human_steps, **t})
+                            "human_steps": out.human_steps, "operator_gave_up": gave_up, **t})
             episodes.append((seed, bool(success), out.frames))
             print(f"rollout {k} (seed {seed}): {'success' if success else 'failure'} in {out.steps} steps; "
                   f"sensor {t.get('sensor_ms_median', 0):.1f} ms, cloud {t.get('cloud_ms_median', 0):.1f} ms, "
                   f"network {t.get('network_ms_median', 0):.1f} ms (p95 {t.get('network_ms_p95', 0):.1f}), command "
                   f"{t.get('command_ms_median', 0):.1f} ms; {t.get('rate_hz', 0):.1f} Hz, jitter "
                   f"{t.get('jitter_ms', 0):.1f} ms"
-                  + (f"; {out.takeovers} takeover(s), {out.human_steps} operator steps" if operator is not None else ""),
+                  + (f"; {out.takeovers} takeover(s), {out.human_steps} operator steps" if operator is not None else "")
+                  + (f"; the operator {operator.reason}" if gave_up else ""),
                   flush=True)
             if args.until_corrected and sum(r["takeovers"] > 0 for r in results) >= args.until_corrected:
                 print(f"{args.until_corrected} corrected rollouts after {len(results)} rollouts", flush=True)
@@ -275,7 +281,12 @@ def _run(args: argparse.Namespace) -> int:
     if operator is not None:
         print(f"takeovers: {sum(r['takeovers'] for r in results)} in "
               f"{sum(r['takeovers'] > 0 for r in results)} of {len(results)} rollouts; "
-              f"{sum(r['human_steps'] for r in results)} operator steps of {sum(r['steps'] for r in results)}")
+              f"{sum(r['human_steps'] for r in results)} operator steps of {sum(r['steps'] for r in results)}"
+              + (f"; the operator gave up on {n_gave} (its correction would not finish the scene)"
+                 if (n_gave := sum(r["operator_gave_up"] for r in results)) else "")
+              + (f"; {n_bad} corrected rollout(s) failed (their episodes are marked failed: dp3-dataset delete "
+                 f"leaves them out)" if (n_bad := sum(r["takeovers"] > 0 and not r["success"] for r in results))
+                 else ""))
         corrected = sum(r["takeovers"] > 0 for r in results)
         if args.until_corrected and corrected < args.until_corrected:
             print(f"only {corrected} of the {args.until_corrected} corrected rollouts asked for in {len(results)} "
@@ -296,7 +307,8 @@ def _operator(args, robot, task, sim: bool):
 
     in_process = task if sim and not args.realtime else None
     rule = takeover.InterventionRule(distance=args.intervene_distance, patience=args.intervene_patience,
-                                     stuck_steps=args.intervene_stuck, stall=args.intervene_stall)
+                                     stuck_steps=args.intervene_stuck, stall=args.intervene_stall,
+                                     give_up=not args.intervene_always)
     return takeover.make_operator(args.takeover, robot, in_process, device=args.takeover_device,
                                   hand_source=args.hand_source, rule=rule,
                                   max_steps=args.max_steps or (task.max_steps if task is not None else None))

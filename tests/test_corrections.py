@@ -207,14 +207,26 @@ def test_refusals(lift_run, lift_demos, corrections, tmp_path, capsys):
     root.attrs["state_names"] = ["s" + n for n in root.attrs["state_names"]]
     refused(train_main, [lift_demos, other, "--out", tmp_path / "y", "--eval-episodes", "0"], "another layout")
     assert not (tmp_path / "y" / "latest.pt").exists()
-    # a round asks for more corrections than the rollouts give: said, and what there is is recorded
+    # a round asks for more corrections than the rollouts give: said, and what there is is recorded. In 20 steps
+    # the expert cannot lift the cube: by default it foresees that and gives up (no correction is recorded) ...
     short = tmp_path / "short.zarr"
-    r = subprocess.run([str(BIN / "dp3-deploy"), str(lift_run[1]), "--robot", "sim", "--episodes", "1", "--seed",
-                        "1000", "--max-steps", "20", "--takeover", "expert", "--intervene-stall", "0.5",
-                        "--until-corrected", "2", "--record", str(short), "--no-browser"], capture_output=True,
-                       text=True, timeout=300, stdin=subprocess.DEVNULL)
+    args = [lift_run[1], "--robot", "sim", "--episodes", "1", "--seed", "1000", "--max-steps", "20", "--takeover",
+            "expert", "--intervene-stall", "0.5", "--until-corrected", "2", "--no-browser"]
+    assert deploy_main(list(map(str, args + ["--record", short]))) == 0
+    out = capsys.readouterr().out
+    assert "0 takeover(s), 0 operator steps; the operator gave up (" in out, out
+    assert "takeovers: 0 in 0 of 1 rollouts; 0 operator steps of 20; the operator gave up on 1" in out, out
+    assert "only 0 of the 2 corrected rollouts asked for in 1 rollouts" in out, out
+    ep = open_dataset(short).episodes()
+    assert len(ep) == 1 and ep[0].source == "policy-deploy" and not ep[0].success
+    # ... while --intervene-always steps in regardless, and the failed correction is said and marked failed
+    always = tmp_path / "always.zarr"
+    r = subprocess.run([str(BIN / "dp3-deploy"), *map(str, args), "--intervene-always", "--record", str(always)],
+                       capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
     assert r.returncode == 0 and "only 1 of the 2 corrected rollouts asked for in 1 rollouts" in r.stdout, r.stdout
-    assert open_dataset(short).n_episodes == 1
+    assert "1 corrected rollout(s) failed" in r.stdout, r.stdout
+    ep = open_dataset(always).episodes()
+    assert len(ep) == 1 and ep[0].source == "policy-corrected" and not ep[0].success
     # counting corrections needs someone who corrects
     refused(deploy_main, [lift_run[1], "--until-corrected", "2", "--no-browser"], "give --takeover too")
     # a rule that cannot be met is refused before anything runs

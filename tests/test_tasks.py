@@ -283,6 +283,90 @@ def test_the_intervention_rules_fire_in_turn_and_each_one_can_be_turned_off():
     assert fired["stall"] == (30, "no success after 30 of 60 steps"), fired
 
 
+def test_a_snapshot_puts_the_episode_back_bit_for_bit():
+    """`Task.restore(Task.snapshot())`: the same actions after it give the same physics states, exactly."""
+    task = collect.make_task("drill", "allegro", collect.TaskConfig(render=False))
+    task.reset(seed=3)
+    expert = task.make_expert()
+    expert.reset()
+    for _ in range(30):  # the hand over the barrel and closing: contacts and warm starts in play
+        task.step(expert.act())
+    snap, steps = task.snapshot(), task.steps
+    actions, states = [], []
+    for _ in range(40):
+        actions.append(expert.act())
+        task.apply(actions[-1])
+        states.append(np.concatenate([task.data.qpos, task.data.qvel, task.data.ctrl]))
+    task.restore(snap)
+    assert task.steps == steps
+    for action, state in zip(actions, states):
+        task.apply(action)
+        np.testing.assert_array_equal(np.concatenate([task.data.qpos, task.data.qvel, task.data.ctrl]), state)
+    task.close()
+
+
+def _knock_the_cube_off(task) -> None:
+    """The cube, pushed off its pedestal, lying on the table 9 cm further along +y (the scene of a failed
+    correction measured in bench/RESULTS.md)."""
+    import mujoco
+
+    from dp3_toolkit.collect.sim.tasks.drill import CUBE_HALF
+
+    pos, _ = task.body_pose("cube")
+    task.set_free_body("cube", np.array([pos[0], pos[1] + 0.09, CUBE_HALF]), np.array([1.0, 0.0, 0.0, 0.0]))
+    mujoco.mj_forward(task.model, task.data)
+    for _ in range(3):  # settle on the table
+        task.step(task.pose_action(*task.tcp_pose(), task._tool_cmd))
+
+
+@pytest.mark.parametrize("knocked", [False, True])
+def test_the_stand_in_gives_up_on_a_scene_its_correction_would_not_finish(knocked):
+    """A policy that stalls at home: with the cube on its pedestal the stand-in's look-ahead (its correction
+    played out in a snapshot) solves the drill task and it takes over; with the cube knocked onto the table its
+    plan drives the drill into the table, so it gives up — leaves the rollout alone, says why, and watches no more —
+    and the simulation is left exactly as it was. ``give_up=False`` steps in all the same (the old operator)."""
+    from dp3_toolkit.collect.sim import SimRobot
+    from dp3_toolkit.collect.takeover import ExpertOperator, InterventionRule
+
+    task = collect.make_task("drill", "allegro", collect.TaskConfig(render=False))
+    task.reset(seed=2)
+    robot = SimRobot.from_task(task, seed=2)
+    if knocked:
+        _knock_the_cube_off(task)
+    rule = InterventionRule(distance=0, stuck_steps=0, stall=0.1)
+    op = ExpertOperator(task, rule, max_steps=task.max_steps)
+    hold = task.pose_action(*task.tcp_pose(), task._tool_cmd)
+    asked = []
+    for step in range(20):
+        before = (task.data.qpos.copy(), task.data.qvel.copy(), task.steps)
+        asked.append(op.requests(robot.state(), step))
+        assert np.array_equal(task.data.qpos, before[0]) and np.array_equal(task.data.qvel, before[1])
+        assert task.steps == before[2]
+        if asked[-1]:
+            break
+        task.step(hold)
+    fired = int(0.1 * task.max_steps)
+    if knocked:
+        assert not any(asked) and op.gave_up and len(asked) == 20, asked
+        assert op.reason.startswith("gave up (no success after") and "would not finish" in op.reason
+        always = ExpertOperator(task, InterventionRule(distance=0, stuck_steps=0, stall=0.1, give_up=False),
+                                max_steps=task.max_steps)
+        always.requests(robot.state(), 0)
+        assert always.requests(robot.state(), fired) == ["toggle"] and not always.gave_up
+        op.reset()
+        assert not op.gave_up and op.reason == ""  # a new rollout is watched again
+    else:
+        assert asked[-1] == ["toggle"] and len(asked) == fired + 1 and not op.gave_up
+        op.begin(robot.state(), task.home_rotation)  # and the correction it foresaw solves the task
+        for _ in range(task.max_steps):
+            task.step(op.command(robot.state(), robot.period))
+            if task.is_success():
+                break
+        assert task.is_success()
+    robot.close()
+    task.close()
+
+
 def test_the_drill_expert_taking_over_with_the_drill_in_hand_keeps_it():
     """The Allegro hand's open and grasp postures have the same mean joint position (the claw's fingers close while
     its thumb opens), so the hand's state is the nearer of the phases' postures, not the side of the range's

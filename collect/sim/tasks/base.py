@@ -9,6 +9,7 @@ step runs IK once and several physics sub-steps, ramping the joint targets over 
 
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -28,6 +29,17 @@ if TYPE_CHECKING:
     from dp3_toolkit.collect.hardware.calibration import Calibration
 
 ROBOT_PREFIX = "robot/"
+
+
+@dataclass(frozen=True)
+class TaskSnapshot:
+    """A task's state at one moment (`Task.snapshot`), opaque to callers: put it back with `Task.restore`."""
+
+    data: mujoco.MjData
+    ik_q: np.ndarray
+    q_cmd: np.ndarray
+    tool_cmd: np.ndarray
+    steps: int
 
 
 @dataclass(frozen=True)
@@ -293,14 +305,32 @@ class Task(ABC):
             raise WorkcellError(f"action must have {self.action_dim} values {self.action_names}, got {action.shape}")
         if not np.isfinite(action).all():
             raise WorkcellError("action contains NaN or inf")
-        pos, rot, tool = self._targets(action)
-        self.drive(self.ik.solve(pos, rot), tool)
-        self.steps += 1
-        self.after_step()
+        self.apply(action)
         success = self.is_success()
         terminated = bool(success and self.config.terminate_on_success)
         truncated = bool(self.steps >= self.max_steps and not terminated)
         return self.observe(), float(success), terminated, truncated, self._info(success)
+
+    def apply(self, action: np.ndarray) -> None:
+        """The physics of one `step` (IK, one control period, the step count), without rendering or checks."""
+        pos, rot, tool = self._targets(np.asarray(action, dtype=float).reshape(-1))
+        self.drive(self.ik.solve(pos, rot), tool)
+        self.steps += 1
+        self.after_step()
+
+    def snapshot(self) -> TaskSnapshot:
+        """Everything an episode continues from: the whole `MjData` (state, controls, warm start and the
+        quantities derived from them), the IK's configuration, the last targets and the step count. After
+        `restore`, the same actions give the same states bit for bit — a look-ahead in a copy of the episode.
+        A subclass that keeps its own state across steps (`after_step`) adds it here."""
+        return TaskSnapshot(copy.copy(self.data), self.ik.configuration.q.copy(), np.array(self._q_cmd, float),
+                            np.array(self._tool_cmd, float), self.steps)
+
+    def restore(self, snap: TaskSnapshot) -> None:
+        """Put back a `snapshot` of this task (the same `MjData` object, so cameras and robots keep theirs)."""
+        mujoco.mj_copyData(self.data, self.model, snap.data)
+        self.ik.configuration.update(snap.ik_q)
+        self._q_cmd, self._tool_cmd, self.steps = snap.q_cmd.copy(), snap.tool_cmd.copy(), snap.steps
 
     def drive(self, q_target: np.ndarray, tool: np.ndarray) -> None:
         """One control period of physics toward arm joint targets ``q_target`` and tool targets ``tool`` (clipped
