@@ -62,9 +62,8 @@ for t in "${tasks[@]}"; do
     failed=$("$bin/python" -c "
 import sys
 from dp3_toolkit.dataset.store import open_dataset
-ds = open_dataset(sys.argv[1])
-print(' '.join(str(e.index) for e in ds.episodes() if e.source == 'policy-corrected' and not e.success))" \
-      "$d/corrections$r.zarr")
+from dp3_toolkit.dataset.interventions import summary
+print(' '.join(map(str, summary(open_dataset(sys.argv[1]))['failed_corrections'])))" "$d/corrections$r.zarr")
     if [[ -n "$failed" ]]; then
       # shellcheck disable=SC2086
       "$bin/dp3-dataset" delete "$d/corrections$r.zarr" $failed --yes --no-backup > "$d/delete$r.log" 2>&1

@@ -55,6 +55,10 @@ def _print_info(d: dict) -> None:
     if iv is not None:
         print(f"  takeovers: {iv['takeovers']} in {iv['episodes_with_takeovers']} of {d['episodes']} episodes; "
               f"{iv['human_frames']} of {iv['human_frames'] + iv['policy_frames']} frames by the operator")
+        if iv["failed_corrections"]:
+            bad = " ".join(map(str, iv["failed_corrections"]))
+            print(f"  failed corrections (marked unsuccessful): episodes {bad} — `dp3-dataset delete {d['path']} "
+                  f"{bad} --yes` leaves them out of training")
     if d["partial_data_ignored"]:
         print("  note: trailing data of an interrupted append is ignored (the next append overwrites it)")
     print("  arrays:")

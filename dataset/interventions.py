@@ -41,14 +41,17 @@ def human_frames(ds: Dataset, episode_sources: list[str] | None = None) -> np.nd
 
 
 def summary(ds: Dataset) -> dict[str, Any] | None:
-    """Takeovers in a dataset: episodes with any, their count, human and policy frames (None without the array)."""
+    """Takeovers in a dataset: episodes with any, their count, human and policy frames, and the corrected episodes
+    marked failed (``failed_corrections``, episode indices: what an operator deletes before training on the round)
+    — None without the array."""
     if KEY not in ds.keys:
         return None
     flags = np.asarray(ds.data[KEY][: ds.n_frames]).astype(bool)
     starts = np.concatenate([[0], ds.episode_ends[:-1]]).astype(int)
     per_episode = [segments(flags[s:e]) for s, e in zip(starts, np.asarray(ds.episode_ends, int))]
+    failed = [e.index for e, p in zip(ds.episodes(), per_episode) if p and not e.success]
     return {"episodes_with_takeovers": int(sum(bool(p) for p in per_episode)),
-            "takeovers": int(sum(len(p) for p in per_episode)),
+            "takeovers": int(sum(len(p) for p in per_episode)), "failed_corrections": failed,
             "human_frames": int(flags.sum()), "policy_frames": int((~flags).sum()),
             "per_episode": [{"takeovers": len(p), "human_frames": int(sum(e - s for s, e in p)),
                              "segments": p} for p in per_episode]}

@@ -227,6 +227,13 @@ def test_refusals(lift_run, lift_demos, corrections, tmp_path, capsys):
     assert "1 corrected rollout(s) failed" in r.stdout, r.stdout
     ep = open_dataset(always).episodes()
     assert len(ep) == 1 and ep[0].source == "policy-corrected" and not ep[0].success
+    from dp3_toolkit.dataset.cli import main as dataset_main
+
+    assert interventions.summary(open_dataset(always))["failed_corrections"] == [0]
+    assert interventions.summary(open_dataset(corrections))["failed_corrections"] == []
+    assert dataset_main(["info", str(always)]) == 0
+    assert f"failed corrections (marked unsuccessful): episodes 0 — `dp3-dataset delete {always} 0 --yes`" in \
+        capsys.readouterr().out
     # counting corrections needs someone who corrects
     refused(deploy_main, [lift_run[1], "--until-corrected", "2", "--no-browser"], "give --takeover too")
     # a rule that cannot be met is refused before anything runs
