@@ -170,7 +170,7 @@ def test_the_rig_matches_frames_by_timestamp_and_refuses_cameras_that_drift_apar
         CameraRig([_Replay(d, K, [0.0])], ["a", "b"])
 
 
-def test_two_real_camera_recordings_fused_through_the_robot_interface(tmp_path):
+def test_two_real_camera_recordings_fused_through_the_robot_interface(tmp_path, capsys):
     """Two RealSense recordings (written by pyrealsense2), each placed by its own calibration, beside the workcell
     behind the robot interface: the cloud is both cameras' points processed once, both depths are kept with the
     skew, and the metadata holds both cameras; dp3-collect refuses a second camera without its calibration."""
@@ -213,11 +213,13 @@ def test_two_real_camera_recordings_fused_through_the_robot_interface(tmp_path):
     finally:
         rt.close()
         task.close()
+    from test_collect import refused_here
+
     out = tmp_path / "x.zarr"
-    r = subprocess.run([str(BIN / "dp3-collect"), "--robot", "sim", "--camera", f"realsense-file:{recs[0]}", "--camera",
-                        f"realsense-file:{recs[1]}", "--calibration", str(cals[0]), "--out", str(out)],
-                       capture_output=True, text=True, timeout=120, check=False)
-    assert r.returncode == 1 and "2 real cameras need 2 --calibration files" in r.stderr and not out.exists()
+    assert "2 real cameras need 2 --calibration files" in refused_here(
+        capsys, "--robot", "sim", "--camera", f"realsense-file:{recs[0]}", "--camera", f"realsense-file:{recs[1]}",
+        "--calibration", str(cals[0]), "--out", str(out))
+    assert not out.exists()
 
 
 def test_a_policy_trained_on_two_real_cameras_is_deployed_with_both(tmp_path, capsys):

@@ -274,3 +274,24 @@ def test_the_devices_depth_scale_is_read_not_assumed(tmp_path):
         f = src.read()
     assert src.info["depth_scale"] == pytest.approx(1e-4)
     np.testing.assert_allclose(f.depth, 0.8, atol=1e-6)
+
+
+def test_closing_a_playback_the_reader_fell_behind_on_leaves_no_thread_behind(tmp_path):
+    """A recording longer than the frames a source queues (64), barely read before it is closed — dp3-collect
+    ending a session, a refused dp3-deploy: the watcher that marks the end used to block for good putting the end
+    marker on the full queue, and close() waited 5 s for it. Now close() ends it."""
+    import threading
+    import time
+
+    d = StreamIntrinsics.from_rs(D_INTR)
+    raw = np.repeat(np.round(plane_depth(d) / 0.001).astype(np.uint16)[None], 60, axis=0)
+    rgb = np.zeros((60, H, W, 3), np.uint8)
+    path = write_recording(tmp_path / "long.db3", raw, rgb, D_INTR, C_INTR, T_CD, FPS)
+    before = set(threading.enumerate())
+    src = RealSenseSource.open_recording(path)
+    assert src.read() is not None
+    time.sleep(1.0)  # the playback runs to its end while the queue is full
+    src.close()
+    for t in set(threading.enumerate()) - before:
+        t.join(timeout=1.0)
+    assert not [t for t in set(threading.enumerate()) - before if t.is_alive()]

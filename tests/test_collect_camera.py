@@ -97,33 +97,40 @@ def test_collect_records_a_realsense_recording_beside_the_simulated_robot(tmp_pa
     real = ep["point_cloud"][0]
     assert (real >= crop[0] - 1e-6).all() and (real <= crop[1] + 1e-6).all()
     assert cam["name"] == "realsense:123456789012"
-    # A second session (another recording of the same camera) appends to the same dataset.
+    # A second session (another recording of the same camera) appends to the same dataset (the entry point in this
+    # process: no second interpreter start-up).
+    from dp3_toolkit.collect.cli import main
+
     second = make_recording(tmp_path / "b", 130) if (tmp_path / "b").mkdir() is None else None
-    p = run("--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1", "--num-points", "128",
-            "--camera", f"realsense-file:{second}", "--calibration", cal, "--out", out, "--no-mcap")
-    assert p.returncode == 0, p.stderr
+    assert main(["--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1", "--num-points",
+                 "128", "--camera", f"realsense-file:{second}", "--calibration", str(cal), "--out", str(out),
+                 "--no-mcap"]) == 0
     assert open_dataset(out).n_episodes == 2
 
 
-def test_real_camera_refusals_leave_no_dataset(tmp_path):
+def test_real_camera_refusals_leave_no_dataset(tmp_path, capsys):
+    """Each refusal is one error and exit status 1 before a dataset is written (dp3-collect's entry point in this
+    process; its console script runs in the test above)."""
+    from test_collect import refused_here
+
     rec = make_recording(tmp_path, 12)
     out = tmp_path / "x.zarr"
     base = ("--robot", "gripper", "--task", "lift", "--source", "scripted", "--episodes", "1", "--no-mcap",
-            "--out", out)
-    p = run(*base, "--camera", "realsense", "--calibration", calibration(tmp_path, np.eye(3)))
-    assert p.returncode == 1 and "no RealSense camera is connected" in p.stderr and not out.exists()
-    p = run(*base, "--camera", f"realsense-file:{rec}")
-    assert p.returncode == 1 and "needs a calibration file" in p.stderr and not out.exists()
-    wrong = calibration(tmp_path, np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]), (640, 480))
-    p = run(*base, "--camera", f"realsense-file:{rec}", "--calibration", wrong)
-    assert p.returncode == 1 and "was made for a 640×480 image" in p.stderr and not out.exists()
-    p = run(*base, "--camera", f"realsense-file:{rec}", "--calibration", calibration(tmp_path,
-            StreamIntrinsics.from_rs(COLOR).K), "--workers", "2")
-    assert p.returncode == 1 and "--workers 1" in p.stderr
-    p = run(*base, "--camera", f"realsense-file:{rec}", "--calibration", calibration(tmp_path,
-            StreamIntrinsics.from_rs(COLOR).K))
-    assert p.returncode == 1 and "the recording ended after 12 frames" in p.stderr
-    assert not out.exists() or open_dataset(out).n_episodes == 0
+            "--out", str(out))
+    good = str(calibration(tmp_path, StreamIntrinsics.from_rs(COLOR).K))
+    (wrong := tmp_path / "wrong").mkdir()  # calibration() writes DIR/calib.json
+    (none := tmp_path / "none").mkdir()
+    for args, message in (
+            (("--camera", "realsense", "--calibration", str(calibration(none, np.eye(3)))),
+             "no RealSense camera is connected"),
+            (("--camera", f"realsense-file:{rec}"), "needs a calibration file"),
+            (("--camera", f"realsense-file:{rec}", "--calibration",
+              str(calibration(wrong, np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]), (640, 480)))),
+             "was made for a 640×480 image"),
+            (("--camera", f"realsense-file:{rec}", "--calibration", good, "--workers", "2"), "--workers 1"),
+            (("--camera", f"realsense-file:{rec}", "--calibration", good), "the recording ended after 12 frames")):
+        assert message in refused_here(capsys, *base, *args)
+        assert not out.exists() or open_dataset(out).n_episodes == 0
 
 
 def test_eye_in_hand_camera_moves_with_the_tcp_in_the_dataset_and_the_viewer(tmp_path):

@@ -392,7 +392,12 @@ class RealSenseSource(CameraSource):
             item: Any = self._raw(f)
         except Exception as exc:  # the SDK swallows callback errors: hand them to read()
             item = exc
-        while not self._closed:  # bounded: playback waits for the reader instead of filling memory
+        self._put(item)
+
+    def _put(self, item: Any) -> None:
+        """Queue ``item`` for `read`, waiting while the queue is full (bounded: playback waits for the reader
+        instead of filling memory) — but not once the source is closed, which nothing reads any more."""
+        while not self._closed:
             try:
                 self._queue.put(item, timeout=0.1)
                 return
@@ -408,7 +413,7 @@ class RealSenseSource(CameraSource):
                 s.stop()
             except RuntimeError:
                 pass
-        self._queue.put(_END)
+        self._put(_END)  # a plain put blocked for good on a full queue: close() then waited its 5 s for this thread
 
     def _read(self) -> CameraFrame | None:
         if hasattr(self, "_pipe"):
