@@ -61,7 +61,7 @@ class PointNetEncoder(nn.Module):
         """
         b, _, c = points.shape
         with torch.no_grad():
-            idx = self.mlp(points).argmax(dim=1)  # (B, F): the winning point of every feature channel
+            idx = self._winner_indices(points)  # (B, F): the winning point of every feature channel
             sorted_idx, order = idx.sort(dim=1)
             new = torch.ones_like(sorted_idx, dtype=torch.bool)
             new[:, 1:] = sorted_idx[:, 1:] != sorted_idx[:, :-1]
@@ -72,6 +72,24 @@ class PointNetEncoder(nn.Module):
         winners = torch.gather(points, 1, uniq.unsqueeze(-1).expand(-1, -1, c))
         feats = self.mlp(winners)  # (B, U, F)
         return feats.gather(1, slot.unsqueeze(1)).squeeze(1)
+
+    #: Rows (clouds × points) the gradient-free pass runs at a time: a block's activations stay in cache instead of
+    #: streaming the whole batch's (256 clouds × 512 points × 448 channels, 235 MB) through memory for every
+    #: LayerNorm and ReLU. bench/policy_speed.py measures it.
+    WINNER_ROWS = 4096
+
+    def _winner_indices(self, points: torch.Tensor) -> torch.Tensor:
+        """Each cloud's arg-max point per feature channel (no autograd), a block of clouds at a time, ReLU in
+        place: the same values row for row as ``self.mlp(points)``, so the same winners."""
+        b, n, _ = points.shape
+        step = max(1, self.WINNER_ROWS // max(n, 1))
+        out = torch.empty(b, self.final_projection[0].in_features, dtype=torch.long, device=points.device)
+        for s in range(0, b, step):
+            x = points[s:s + step]
+            for layer in self.mlp:
+                x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
+            out[s:s + step] = x.argmax(dim=1)
+        return out
 
 
 class ObsEncoder(nn.Module):

@@ -42,11 +42,18 @@ def test_short_sequence_kernels_compute_the_same_unet(length):
     torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
 
 
-def test_winners_only_backward_gives_the_same_gradients():
+@pytest.mark.parametrize("rows", [4096, 450])
+def test_winners_only_backward_gives_the_same_gradients(rows, monkeypatch):
+    """The same features and gradients as pooling over every point; the gradient-free pass that finds the
+    winners gives exactly the full MLP's arg-max, in one block of clouds or in several (450 rows: 2 clouds of 200
+    points a block, the last block short)."""
     torch.manual_seed(0)
+    monkeypatch.setattr(PointNetEncoder, "WINNER_ROWS", rows)
     enc = PointNetEncoder()
-    pts = torch.rand(6, 200, 3)
+    pts = torch.rand(7, 200, 3)
     pts[:, 150:] = 0.0  # zero padding: tied maxima
+    with torch.no_grad():
+        assert torch.equal(enc._winner_indices(pts), enc.mlp(pts).argmax(dim=1))
     grads = {}
     for fast in (False, True):
         model_module.set_short_sequence_kernels(fast)
