@@ -196,9 +196,10 @@ class InterventionRule:
     than ``stuck_distance`` m over the last ``stuck_steps`` steps with the task unsolved (no progress); or the task
     not solved after ``stall`` × the episode's steps. ``distance=0`` or ``stuck_steps=0`` turns that rule off (an
     operator who steps in only when the policy stalls). With ``give_up`` the operator first plays its correction
-    out in a copy of the simulation and, where its plan would not finish the scene (the policy knocked the target
-    off its stand, say), leaves the rollout to the policy instead of recording a failed correction — what an
-    operator who sees the scene is past saving does."""
+    out in a copy of the simulation, backs off to an earlier phase where continuing would fail (the approach
+    above an object the grasp would miss), and where nothing it can do finishes the scene (the policy knocked the
+    target off its stand, say) leaves the rollout to the policy instead of recording a failed correction — what
+    an operator who sees the scene is past saving does."""
 
     distance: float = 0.04
     patience: int = 3
@@ -210,9 +211,10 @@ class InterventionRule:
 
 class ExpertOperator(Operator):
     """The task's scripted expert standing in for the operator (simulation): it takes over when the rule fires and
-    drives to the end of the rollout, restarted from the state it finds — unless (``rule.give_up``) its correction,
-    played out first in a snapshot of the simulation, would not solve the task within the rollout's budget: then
-    it gives up (`gave_up`) and watches no more that rollout."""
+    drives to the end of the rollout, restarted from the state it finds. With ``rule.give_up`` it first plays its
+    correction out in a snapshot of the simulation (`foresee`); where that would not solve the task within the
+    rollout's budget it backs off to an earlier phase and tries again (the approach above an object its grasp
+    would miss), and where nothing it can do solves it, it gives up (`gave_up`) and watches no more that rollout."""
 
     name = "expert"
 
@@ -229,6 +231,7 @@ class ExpertOperator(Operator):
         self._plan: np.ndarray | None = None  # the expert's waypoints as planned at the rollout's start
         self.reason = ""
         self.gave_up = False  # this rollout: the rule fired, but the expert's correction would not have finished
+        self._phase: int | None = None  # where the look-ahead found the correction that finishes (None: resume's)
 
     def plan_path(self) -> np.ndarray:
         """The expert's waypoints planned from the current scene, from the TCP's episode start."""
@@ -251,19 +254,26 @@ class ExpertOperator(Operator):
         t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
         return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
 
-    def can_finish(self) -> bool:
-        """Whether the expert, taking over now, solves the task within the rollout's budget: its correction played
-        out in a snapshot of the simulation (bit for bit what taking over would do), then the state put back."""
+    def foresee(self) -> int | None:
+        """The phase the expert, taking over now, should continue at to solve the task within the rollout's
+        budget — the one `resume` picks, else an earlier one of its `retries` (backing off to try again) — each
+        correction played out in a snapshot of the simulation (bit for bit what taking over would do), the state
+        put back after; None when none solves it. An expert without ``resume`` starts over (phase 0)."""
         snap = self.task.snapshot()
         try:
             probe = self.task.make_expert()
             resume = getattr(probe, "resume", None)
-            resume(start=self._origin) if resume is not None else probe.reset()
-            for _ in range(self.max_steps):
-                self.task.apply(probe.act())
-                if self.task.is_success():
-                    return True
-            return False
+            if resume is not None:
+                resume(start=self._origin)
+            options = list(getattr(probe, "retries", [0])) if resume is not None else [0]
+            for k in options:
+                self.task.restore(snap)
+                resume(start=self._origin, phase=k) if resume is not None else probe.reset()
+                for _ in range(self.max_steps):
+                    self.task.apply(probe.act())
+                    if self.task.is_success():
+                        return k
+            return None
         finally:
             self.task.restore(snap)
 
@@ -275,10 +285,12 @@ class ExpertOperator(Operator):
             self._off, self._trail, self._origin = 0, [], self.task.tcp_pose()[0].copy()
             self._plan = self.plan_path()
         wants = self._rule_fires(state, step)
-        if wants and self.rule.give_up and not self.can_finish():
-            self.gave_up = True
-            self.reason = f"gave up ({self.reason}): its correction would not finish this scene"
-            return []
+        if wants and self.rule.give_up:
+            self._phase = self.foresee()
+            if self._phase is None:
+                self.gave_up = True
+                self.reason = f"gave up ({self.reason}): its correction would not finish this scene"
+                return []
         return wants
 
     def _rule_fires(self, state: Any, step: int) -> list[str]:
@@ -307,7 +319,7 @@ class ExpertOperator(Operator):
     def begin(self, state: Any, home: np.ndarray) -> None:
         # plans from the current state and continues at the phase the robot is on (a grasp is not let go)
         resume = getattr(self.expert, "resume", None)
-        self.phase = resume(start=self._origin) if resume is not None else self.expert.reset()
+        self.phase = resume(start=self._origin, phase=self._phase) if resume is not None else self.expert.reset()
         self._driving = True
 
     def command(self, state: Any, dt: float) -> np.ndarray:
@@ -319,7 +331,7 @@ class ExpertOperator(Operator):
     def reset(self) -> None:
         """A new rollout."""
         self._driving, self._off, self._trail, self._origin, self._plan, self.reason = False, 0, [], None, None, ""
-        self.gave_up = False
+        self.gave_up, self._phase = False, None
 
     def status_text(self) -> str:
         return f"expert ({self.reason})" if self.reason else "expert"

@@ -367,6 +367,44 @@ def test_the_stand_in_gives_up_on_a_scene_its_correction_would_not_finish(knocke
     task.close()
 
 
+def test_the_stand_in_backs_off_to_the_approach_where_continuing_the_grasp_would_miss():
+    """A trained policy's rollout (drill, scene 251012: its first 99 actions, recorded by dp3-deploy in
+    bench/corrections.sh's stuck-only round) ends with the open hand at the barrel's height beside a drill it has
+    nudged. `resume` continues the descent and grasp from there, which misses the drill; the stand-in's
+    look-ahead finds that, backs off to the approach above the drill (the earlier open-hand phase), and the
+    correction it then drives solves the task."""
+    from pathlib import Path
+
+    from dp3_toolkit.collect.sim import SimRobot
+    from dp3_toolkit.collect.takeover import ExpertOperator, InterventionRule
+
+    actions = np.load(Path(__file__).parent / "data" / "drill_policy_missed_grasp_seed251012.npy").astype(float)
+    task = collect.make_task("drill", "allegro", collect.TaskConfig(render=False))
+    robot = SimRobot.from_task(task, seed=251012)
+    origin = task.tcp_pose()[0].copy()
+    op = ExpertOperator(task, InterventionRule(distance=0, stuck_steps=0, stall=0.9), max_steps=task.max_steps)
+    for step, action in enumerate(actions):
+        assert op.requests(robot.state(), step) == []
+        task.step(action)
+    snap = task.snapshot()
+    plain = task.make_expert()
+    assert plain.resume(start=origin) == 1 and plain.retries == [1, 0]  # the descent, else the approach
+    for _ in range(task.max_steps):
+        task.apply(plain.act())
+    assert not task.is_success()  # continuing the grasp misses
+    task.restore(snap)
+    assert op.requests(robot.state(), len(actions)) == ["toggle"] and not op.gave_up
+    op.begin(robot.state(), task.home_rotation)
+    assert op.phase == 0
+    for _ in range(task.max_steps):
+        task.step(op.command(robot.state(), robot.period))
+        if task.is_success():
+            break
+    assert task.is_success()
+    robot.close()
+    task.close()
+
+
 def test_the_drill_expert_taking_over_with_the_drill_in_hand_keeps_it():
     """The Allegro hand's open and grasp postures have the same mean joint position (the claw's fingers close while
     its thumb opens), so the hand's state is the nearer of the phases' postures, not the side of the range's

@@ -574,6 +574,7 @@ class WaypointExpert(Expert):
 
     def reset(self) -> None:
         super().reset()
+        self.retries: list[int] = [0]
         self._phases = self.phases()
         self._k = -1
         pos, rot = self.task.tcp_pose()
@@ -582,15 +583,17 @@ class WaypointExpert(Expert):
         self._n = 0
         self._i = 0
 
-    def resume(self, tolerance: float = 0.03, start: np.ndarray | None = None) -> int:
+    def resume(self, tolerance: float = 0.03, start: np.ndarray | None = None, phase: int | None = None) -> int:
         """Take over from the current state, mid-episode: plan the phases from the scene as it is now and continue at
         the phase whose path the TCP is nearest (the segment into that phase's goal, with the tool open or closed as
         that phase wants it), so a held object is not let go and a reached pose not redone; a tool closed on nothing
         opens and grasps again. ``start`` is where the
         episode's TCP began (the plan's first point; default: where it is now). A TCP further than ``tolerance`` m
         from that path first goes back to the segment's first waypoint (the phase before: e.g. the approach pose
-        above the object) rather than cutting across to the path near the object. Returns the phase it continues
-        at."""
+        above the object) rather than cutting across to the path near the object. ``phase`` continues at that
+        phase instead, one of `retries`: the chosen phase, then the earlier ones that want the tool as it is now,
+        nearest first (backing off to try again: e.g. the approach pose above an object the grasp missed). Returns
+        the phase it continues at."""
         self.reset()
         pos, _ = self.task.tcp_pose()
         tool = np.asarray(self.task._tool_cmd, dtype=float)
@@ -632,6 +635,13 @@ class WaypointExpert(Expert):
                 best, best_d = k, d
         if best_d > tolerance and best > 0 and as_now(best - 1):
             best -= 1  # back to the segment's first waypoint, the tool as it is
+        self.retries = [best]
+        while self.retries[-1] > 0 and as_now(self.retries[-1] - 1):
+            self.retries.append(self.retries[-1] - 1)
+        if phase is not None:
+            if phase not in self.retries:
+                raise ValueError(f"phase {phase} does not continue from here (the tool as it is now): {self.retries}")
+            best = phase
         self._phases = self.phases()  # fresh callables: the goals are computed again when each phase starts
         self._k = best - 1
         return best
