@@ -88,7 +88,7 @@ class PointNetEncoder(nn.Module):
             x = points[s:s + step]
             for layer in self.mlp:
                 x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
-            out[s:s + step] = x.argmax(dim=1)
+            out[s:s + step] = x.max(dim=1).indices  # the first maximum, as argmax (documented), and faster
         return out
 
 
