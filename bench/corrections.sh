@@ -50,6 +50,7 @@ for t in "${tasks[@]}"; do
   echo "| $task | seed $seed | 10 demos | $base | 0 | – |"
   sets=("$d/demos.zarr")
   human=0
+  corrected=0
   for r in $(seq 1 "$rounds"); do
     # shellcheck disable=SC2086
     have "$d/corrections$r.zarr" || "$bin/dp3-deploy" "$d/run$((r - 1))/latest.pt" --robot sim \
@@ -71,11 +72,16 @@ print(' '.join(map(str, summary(open_dataset(sys.argv[1]))['failed_corrections']
     fi
     sets+=("$d/corrections$r.zarr")
     human=$((human + $(cat "$d/corrections$r.spent")))
+    corrected=$((${corrected:-0} + $("$bin/python" -c "
+import sys
+from dp3_toolkit.dataset.store import open_dataset
+from dp3_toolkit.dataset.interventions import summary
+print(summary(open_dataset(sys.argv[1]))['episodes_with_takeovers'])" "$d/corrections$r.zarr")))
     # shellcheck disable=SC2086
     have "$d/run$r/latest.pt" || "$bin/dp3-train" "${sets[@]}" --train-on human --out "$d/run$r" --eval-episodes 0 \
       --seed "$seed" ${DP3_TRAIN_ARGS:-} > "$d/run$r.log" 2>&1
     ok=$(evaluate "$d/run$r")
-    echo "| $task | seed $seed | 10 demos + $r round(s) of 10 corrected rollouts | $ok | $human | $(python3 -c "
+    echo "| $task | seed $seed | 10 demos + $r round(s): $corrected corrected rollouts | $ok | $human | $(python3 -c "
 a, b = '$base'.split('/'), '$ok'.split('/'); print(f'{100 * (int(b[0]) - int(a[0])) / int(a[1]) / max($human, 1) * 100:+.1f} pp')") |"
   done
   # the control: the same number of human frames as fresh demonstrations (whole episodes, new scenes)
