@@ -357,14 +357,19 @@ def test_the_stand_in_gives_up_on_a_scene_its_correction_would_not_finish(knocke
         assert not op.gave_up and op.reason == ""  # a new rollout is watched again
     else:
         assert asked[-1] == ["toggle"] and len(asked) == fired + 1 and not op.gave_up
-        op.begin(robot.state(), task.home_rotation)  # and the correction it foresaw solves the task
-        for _ in range(task.max_steps):
-            task.step(op.command(robot.state(), robot.period))
-            if task.is_success():
-                break
-        assert task.is_success()
+        assert _operator_solves(op, task, robot)  # and the correction it foresaw solves the task
     robot.close()
     task.close()
+
+
+def _operator_solves(op, task, robot) -> bool:
+    """Hand the operator control (bumpless) and step its actions until the task is solved or the budget ends."""
+    op.begin(robot.state(), task.home_rotation)
+    for _ in range(task.max_steps):
+        task.step(op.command(robot.state(), robot.period))
+        if task.is_success():
+            return True
+    return False
 
 
 def test_the_stand_in_backs_off_to_the_approach_where_continuing_the_grasp_would_miss():
@@ -394,13 +399,7 @@ def test_the_stand_in_backs_off_to_the_approach_where_continuing_the_grasp_would
     assert not task.is_success()  # continuing the grasp misses
     task.restore(snap)
     assert op.requests(robot.state(), len(actions)) == ["toggle"] and not op.gave_up
-    op.begin(robot.state(), task.home_rotation)
-    assert op.phase == 0
-    for _ in range(task.max_steps):
-        task.step(op.command(robot.state(), robot.period))
-        if task.is_success():
-            break
-    assert task.is_success()
+    assert _operator_solves(op, task, robot) and op.phase == 0  # from the approach
     robot.close()
     task.close()
 
