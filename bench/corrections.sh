@@ -30,6 +30,14 @@ evaluate() {  # run_dir → "k/20"
   have "$1/eval.json" || "$bin/dp3-eval" "$1/latest.pt" --episodes 20 --seed 1000 --workers 2 --json "$1/eval.json" >> "$1.log" 2>&1
   python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(f\"{r['successes']}/{r['episodes']}\")" "$1/eval.json"
 }
+takeovers() {  # dataset key → a field of its takeover summary (dataset.interventions.summary), lists space-separated
+  "$bin/python" -c "
+import sys
+from dp3_toolkit.dataset.store import open_dataset
+from dp3_toolkit.dataset.interventions import summary
+v = summary(open_dataset(sys.argv[1]))[sys.argv[2]]
+print(' '.join(map(str, v)) if isinstance(v, list) else v)" "$1" "$2"
+}
 frames() {  # dataset → frames by a human (all of a demo dataset, the takeovers of corrections)
   "$bin/python" -c "
 import sys
@@ -60,11 +68,7 @@ for t in "${tasks[@]}"; do
     # the operator's frames this round, counted before any failed correction is left out (they cost human time)
     [[ -e "$d/corrections$r.spent" ]] || frames "$d/corrections$r.zarr" > "$d/corrections$r.spent"
     # a correction that did not solve the task is left out of the round, as an operator discards one
-    failed=$("$bin/python" -c "
-import sys
-from dp3_toolkit.dataset.store import open_dataset
-from dp3_toolkit.dataset.interventions import summary
-print(' '.join(map(str, summary(open_dataset(sys.argv[1]))['failed_corrections'])))" "$d/corrections$r.zarr")
+    failed=$(takeovers "$d/corrections$r.zarr" failed_corrections)
     if [[ -n "$failed" ]]; then
       # shellcheck disable=SC2086
       "$bin/dp3-dataset" delete "$d/corrections$r.zarr" $failed --yes --no-backup > "$d/delete$r.log" 2>&1
@@ -72,11 +76,7 @@ print(' '.join(map(str, summary(open_dataset(sys.argv[1]))['failed_corrections']
     fi
     sets+=("$d/corrections$r.zarr")
     human=$((human + $(cat "$d/corrections$r.spent")))
-    corrected=$((${corrected:-0} + $("$bin/python" -c "
-import sys
-from dp3_toolkit.dataset.store import open_dataset
-from dp3_toolkit.dataset.interventions import summary
-print(summary(open_dataset(sys.argv[1]))['episodes_with_takeovers'])" "$d/corrections$r.zarr")))
+    corrected=$((corrected + $(takeovers "$d/corrections$r.zarr" episodes_with_takeovers)))
     # shellcheck disable=SC2086
     have "$d/run$r/latest.pt" || "$bin/dp3-train" "${sets[@]}" --train-on human --out "$d/run$r" --eval-episodes 0 \
       --seed "$seed" ${DP3_TRAIN_ARGS:-} > "$d/run$r.log" 2>&1

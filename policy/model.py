@@ -73,9 +73,9 @@ class PointNetEncoder(nn.Module):
         feats = self.mlp(winners)  # (B, U, F)
         return feats.gather(1, slot.unsqueeze(1)).squeeze(1)
 
-    #: Rows (clouds × points) the gradient-free pass runs at a time: a block's activations stay in cache instead of
-    #: streaming the whole batch's (256 clouds × 512 points × 448 channels, 235 MB) through memory for every
-    #: LayerNorm and ReLU. bench/policy_speed.py measures it.
+    #: Rows (clouds × points) the gradient-free pass runs at a time, instead of the whole batch's activations at once
+    #: (256 clouds × 512 points × 448 channels, 235 MB): less transient memory, and no page faults where freed memory
+    #: is returned to the system (bench/RESULTS.md, "Policy speed": dp3-train, which keeps it, runs as fast as before).
     WINNER_ROWS = 4096
 
     def _winner_indices(self, points: torch.Tensor) -> torch.Tensor:
