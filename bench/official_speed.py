@@ -3,11 +3,16 @@
 Run (ours in .venv, the official code in its own environment, see bench/official_env.sh):
     .venv/bin/python bench/official_speed.py --official DIR/src/3D-Diffusion-Policy --official-python DIR/venv/bin/python
 
-Both sides build Simple DP3 with the paper's shapes (H = 4, To = 2, 512 points, Ds = 9, Da = 4) and time, after
-warm-up, the median of (a) one training step at batch 128 — loss, backward, AdamW, EMA — and (b) one inference,
-batch 1, 10 DDIM steps, normalization included. Rounds alternate: ours in this process, then the official code in a
-fresh subprocess of its environment (its start-up is not timed), so that drift of this noisy machine hits both
-alike; each round's ratios are printed, then the range over rounds.
+Ours is timed as `dp3-train` runs it: `Trainer.train_step` (window gathering and augmentation, loss, backward,
+fused AdamW, the schedule, the EMA) on a real dataset (``--data``, default 10 scripted lift demos at 512 points
+recorded now), in a process where the Trainer has set `retain_freed_memory`. The official code builds Simple DP3
+from its own config with the same shapes (H = 4, To = 2, 512 points, the dataset's state and action sizes) and
+times its train.py's per-batch work on a batch of the same size (128), once as it ships (glibc's default
+allocator) and once with the same allocator settings given from outside (GLIBC_TUNABLES), so the ratio that is
+only the allocator shows. Inference: batch 1, 10 DDIM steps, normalization included. Medians after warm-up.
+Rounds alternate: ours in a fresh subprocess, then the official code in fresh subprocesses of its environment
+(start-up not timed), so that drift of this noisy machine hits both alike; each round's ratios are printed, then
+the range over rounds.
 """
 
 from __future__ import annotations
@@ -33,46 +38,51 @@ def median_time(fn, repeats: int, warmup: int) -> float:
     return float(np.median(ts))
 
 
-def batches(torch):
+#: glibc settings equal to `dp3_toolkit.policy.allocator.retain_freed_memory`, given from outside a process.
+RETAIN_TUNABLES = "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=2147483647"
+
+
+def batches(torch, state_dim: int = 9, action_dim: int = 4):
     g = torch.Generator().manual_seed(1)
-    train = {"point_cloud": torch.rand(128, 4, 512, 3, generator=g), "agent_pos": torch.randn(128, 4, 9, generator=g),
-             "action": torch.randn(128, 4, 4, generator=g)}
-    infer = {"point_cloud": torch.rand(1, 2, 512, 3, generator=g), "agent_pos": torch.randn(1, 2, 9, generator=g)}
+    train = {"point_cloud": torch.rand(128, 4, 512, 3, generator=g),
+             "agent_pos": torch.randn(128, 4, state_dim, generator=g),
+             "action": torch.randn(128, 4, action_dim, generator=g)}
+    infer = {"point_cloud": torch.rand(1, 2, 512, 3, generator=g), "agent_pos": torch.randn(1, 2, state_dim, generator=g)}
     return train, infer
 
 
-def time_ours(train_repeats: int, infer_repeats: int) -> dict[str, float]:
+def time_ours(data: str, train_repeats: int, infer_repeats: int) -> dict[str, float]:
+    """`dp3-train`'s own step on DATA (runs inside ``--worker ours``)."""
+    import tempfile
+
     import torch
 
-    from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig
-    from dp3_toolkit.policy.train import EMA
+    from dp3_toolkit.policy.train import TrainConfig, Trainer
 
-    torch.manual_seed(0)
-    pol = DP3Policy(PolicyConfig(state_dim=9, action_dim=4, num_points=512))
-    train, infer = batches(torch)
-    pol.normalizer.fit({"action": train["action"].numpy(), "agent_pos": train["agent_pos"].numpy(),
-                        "point_cloud": train["point_cloud"].numpy()})
-    opt = torch.optim.AdamW(pol.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6, fused=True)
-    ema = EMA(pol)
-    gen = torch.Generator().manual_seed(0)
-    batch = {**train, "point_cloud": train["point_cloud"][:, :2], "agent_pos": train["agent_pos"][:, :2]}
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = TrainConfig(target_steps=1500, eval_episodes=0, device="cpu", seed=0)
+        tr = Trainer(data, tmp, {"horizon": 4, "n_obs_steps": 2, "n_action_steps": 3, "num_inference_steps": 10},
+                     cfg, resume=False)
+        rng = np.random.default_rng(0)
+        tr.policy.train()
 
-    def step():  # what dp3-train does per batch (it gathers only the To observation frames)
-        loss = pol.compute_loss(batch, gen)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        ema.update(pol)
+        def step():  # one batch of Trainer.run: a shuffled slice of windows, its augmentation, train_step
+            windows = rng.permutation(len(tr.data))[: tr.cfg.batch_size]
+            aug = np.random.default_rng([0, 0, tr.step]) if tr.data.shift or tr.data.rotate else None
+            tr.train_step(windows, aug)
 
-    pol.train()
-    t_train = median_time(step, train_repeats, 1)
-    net = ema.model
-    t_infer = median_time(lambda: net.predict_action(infer, generator=gen), infer_repeats, 3)
-    return {"train_step_s": t_train, "inference_s": t_infer}
+        t_train = median_time(step, train_repeats, 1)
+        net = tr.ema.model
+        _, infer = batches(torch, tr.pconf.state_dim, tr.pconf.action_dim)
+        gen = torch.Generator().manual_seed(0)
+        t_infer = median_time(lambda: net.predict_action(infer, generator=gen), infer_repeats, 3)
+    return {"train_step_s": t_train, "inference_s": t_infer, "state_dim": tr.pconf.state_dim,
+            "action_dim": tr.pconf.action_dim, "batch_size": tr.cfg.batch_size}
 
 
-def time_official(official: str, train_repeats: int, infer_repeats: int) -> dict[str, float]:
-    """Runs inside the official environment (``--worker``)."""
+def time_official(official: str, train_repeats: int, infer_repeats: int, state_dim: int,
+                  action_dim: int) -> dict[str, float]:
+    """Runs inside the official environment (``--worker official``)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from official_dp3 import _stub_modules
 
@@ -88,13 +98,14 @@ def time_official(official: str, train_repeats: int, infer_repeats: int) -> dict
         cfg = compose(config_name="simple_dp3", overrides=["horizon=4", "n_obs_steps=2", "n_action_steps=3"])
     OmegaConf.set_struct(cfg, False)
     cfg.task.shape_meta = {"obs": {"point_cloud": {"shape": [512, 3], "type": "point_cloud"},
-                                   "agent_pos": {"shape": [9], "type": "low_dim"}}, "action": {"shape": [4]}}
+                                   "agent_pos": {"shape": [state_dim], "type": "low_dim"}},
+                           "action": {"shape": [action_dim]}}
     from diffusion_policy_3d.model.common.normalizer import LinearNormalizer
 
     torch.manual_seed(0)
     policy = hydra.utils.instantiate(cfg.policy)
     ema_model = hydra.utils.instantiate(cfg.policy)
-    train, infer = batches(torch)
+    train, infer = batches(torch, state_dim, action_dim)
     normalizer = LinearNormalizer()
     normalizer.fit(data={"action": train["action"], "agent_pos": train["agent_pos"],
                          "point_cloud": train["point_cloud"]}, last_n_dims=1, mode="limits")
@@ -119,40 +130,68 @@ def time_official(official: str, train_repeats: int, infer_repeats: int) -> dict
     return {"train_step_s": t_train, "inference_s": t_infer}
 
 
+def worker(args: list[str], env: dict[str, str] | None = None, python: str = sys.executable) -> dict:
+    out = subprocess.run([python, __file__, *args], capture_output=True, text=True, env=env)
+    if out.returncode:
+        raise SystemExit(f"{' '.join(args[:2])} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--official", required=True, help="the official checkout's 3D-Diffusion-Policy folder")
     ap.add_argument("--official-python", help="python of the official environment (needed unless --worker)")
+    ap.add_argument("--data", help="the dataset our step trains on (default: 10 scripted lift demos recorded now)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--train-repeats", type=int, default=5)
     ap.add_argument("--infer-repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--worker", choices=("ours", "official"), help=argparse.SUPPRESS)
+    ap.add_argument("--dims", type=int, nargs=2, default=(9, 4), help=argparse.SUPPRESS)
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(args.threads)
-    if args.worker:
-        print(json.dumps(time_official(args.official, args.train_repeats, args.infer_repeats)))
+    if args.worker == "official":
+        print(json.dumps(time_official(args.official, args.train_repeats, args.infer_repeats, *args.dims)))
         return
+    if args.worker == "ours":
+        print(json.dumps(time_ours(args.data, args.train_repeats, args.infer_repeats)))
+        return
+    import os
+    import tempfile
+
     commit = subprocess.run(["git", "-C", args.official, "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     print(f"official code at {args.official} (commit {commit or 'unknown'}), {args.threads} threads")
-    train_r, infer_r = [], []
-    for r in range(args.rounds):
-        ours = time_ours(args.train_repeats, args.infer_repeats)
-        out = subprocess.run([args.official_python, __file__, "--worker", "--official", args.official,
-                              "--train-repeats", str(args.train_repeats), "--infer-repeats", str(args.infer_repeats),
-                              "--threads", str(args.threads)], capture_output=True, text=True, check=True)
-        theirs = json.loads(out.stdout.strip().splitlines()[-1])
-        train_r.append(theirs["train_step_s"] / ours["train_step_s"])
-        infer_r.append(theirs["inference_s"] / ours["inference_s"])
-        print(f"round {r + 1}: train step ours {ours['train_step_s']:.3f} s, official {theirs['train_step_s']:.3f} s "
-              f"-> {train_r[-1]:.2f}x; inference ours {1e3 * ours['inference_s']:.1f} ms, official "
-              f"{1e3 * theirs['inference_s']:.1f} ms -> {infer_r[-1]:.2f}x", flush=True)
-    print(f"Simple DP3 vs official: training step {min(train_r):.2f}-{max(train_r):.2f}x (median "
-          f"{np.median(train_r):.2f}x), inference {min(infer_r):.2f}-{max(infer_r):.2f}x (median "
-          f"{np.median(infer_r):.2f}x) over {args.rounds} rounds")
+    reps = ["--train-repeats", str(args.train_repeats), "--infer-repeats", str(args.infer_repeats),
+            "--threads", str(args.threads), "--official", args.official]
+    tuned = {**os.environ, "GLIBC_TUNABLES": RETAIN_TUNABLES}
+    ratios: dict[str, list[float]] = {"train": [], "train_tuned": [], "infer": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        data = args.data
+        if data is None:
+            data = str(Path(tmp) / "lift.zarr")
+            subprocess.run([str(Path(sys.executable).parent / "dp3-collect"), "--source", "scripted", "--episodes",
+                            "10", "--num-points", "512", "--out", data, "--no-mcap"], check=True, capture_output=True)
+        for r in range(args.rounds):
+            ours = worker(["--worker", "ours", "--data", data, *reps])
+            dims = ["--dims", str(ours["state_dim"]), str(ours["action_dim"])]
+            theirs = worker(["--worker", "official", *reps, *dims], python=args.official_python)
+            tuned_t = worker(["--worker", "official", *reps, *dims], env=tuned, python=args.official_python)
+            ratios["train"].append(theirs["train_step_s"] / ours["train_step_s"])
+            ratios["train_tuned"].append(tuned_t["train_step_s"] / ours["train_step_s"])
+            ratios["infer"].append(theirs["inference_s"] / ours["inference_s"])
+            print(f"round {r + 1}: train step ours {ours['train_step_s']:.3f} s, official {theirs['train_step_s']:.3f} s "
+                  f"-> {ratios['train'][-1]:.2f}x (official with our allocator settings {tuned_t['train_step_s']:.3f} s "
+                  f"-> {ratios['train_tuned'][-1]:.2f}x); inference ours {1e3 * ours['inference_s']:.1f} ms, official "
+                  f"{1e3 * theirs['inference_s']:.1f} ms -> {ratios['infer'][-1]:.2f}x", flush=True)
+
+    def span(v: list[float]) -> str:
+        return f"{min(v):.2f}-{max(v):.2f}x (median {np.median(v):.2f}x)"
+
+    print(f"Simple DP3 vs official over {args.rounds} rounds: training step {span(ratios['train'])}; against the "
+          f"official code with our allocator settings {span(ratios['train_tuned'])}; inference {span(ratios['infer'])}")
 
 
 if __name__ == "__main__":

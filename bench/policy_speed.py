@@ -7,7 +7,8 @@ the diffusers scheduler stepping in Python and plain (per-parameter) AdamW/EMA l
 implementation does. The optimized inference is `predict_action` as shipped (`policy/sampler.py`: dense per-horizon
 matrices, cached FiLM, DDIM as per-step coefficients, traced for small models); the optimized training step trims
 kernels on length-1/2 sequences (exact), uses the winners-only max-pool backward, fused AdamW and foreach EMA.
-Inference is timed in alternating rounds (baseline, optimized, baseline, ...) and each round's ratio printed, since
+Both run in one process with `retain_freed_memory` set, as `dp3-train` sets it on CPU (``--glibc-default`` leaves
+glibc's allocator as it is). Inference is timed in alternating rounds (baseline, optimized, baseline, ...) and each round's ratio printed, since
 this machine's speed drifts. Outputs of the two paths are compared. Official figures on a 2-core CPU
 (`dp3-official.md` §11.3): Simple DP3 ≈ 49 ms per inference and ≈ 1.15 s per training step; DP3 ≈ 0.63 s.
 """
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 
 from dp3_toolkit.policy import model as model_module
+from dp3_toolkit.policy.allocator import retain_freed_memory
 from dp3_toolkit.policy.dp3 import DP3Policy, PolicyConfig
 from dp3_toolkit.policy.train import EMA
 
@@ -85,8 +87,12 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="alternating baseline/optimized inference rounds")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--bf16", action="store_true", help="also time the training step under bf16 autocast")
+    ap.add_argument("--glibc-default", action="store_true",
+                    help="leave glibc's allocator as it is (dp3-train sets retain_freed_memory on CPU)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if not args.glibc_default:
+        print(f"retain_freed_memory: {retain_freed_memory()}")
     official = {"simple_dp3": (0.049, 1.15), "dp3": (0.63, 13.3)}
     for variant in args.variants:
         pol = build(variant)
