@@ -1,12 +1,13 @@
-"""Simple DP3 speed, ours against the official code, alternating in one run on this machine.
+"""Simple DP3 (or DP3) speed, ours against the official code, alternating in one run on this machine.
 
 Run (ours in .venv, the official code in its own environment, see bench/official_env.sh):
     .venv/bin/python bench/official_speed.py --official DIR/src/3D-Diffusion-Policy --official-python DIR/venv/bin/python
 
-Ours is timed as `dp3-train` runs it: `Trainer.train_step` (window gathering and augmentation, loss, backward,
+``--variants simple_dp3 dp3`` also times DP3 (the paper's widths) the same way, with half the training and a third
+of the inference repeats (its steps take seconds on both sides). Ours is timed as `dp3-train` runs it: `Trainer.train_step` (window gathering and augmentation, loss, backward,
 fused AdamW, the schedule, the EMA) on a real dataset (``--data``, default 10 scripted lift demos at 512 points
-recorded now), in a process where the Trainer has set `retain_freed_memory`. The official code builds Simple DP3
-from its own config with the same shapes (H = 4, To = 2, 512 points, the dataset's state and action sizes) and
+recorded now), in a process where the Trainer has set `retain_freed_memory`. The official code builds the model
+from its own config (simple_dp3.yaml or dp3.yaml) with the same shapes (H = 4, To = 2, 512 points, the dataset's state and action sizes) and
 times its train.py's per-batch work on a batch of the same size (128), once as it ships (glibc's default
 allocator) and once with the same allocator settings given from outside (GLIBC_TUNABLES), so the ratio that is
 only the allocator shows. Inference: batch 1, 10 DDIM steps, normalization included. Medians after warm-up.
@@ -51,7 +52,7 @@ def batches(torch, state_dim: int = 9, action_dim: int = 4):
     return train, infer
 
 
-def time_ours(data: str, train_repeats: int, infer_repeats: int) -> dict[str, float]:
+def time_ours(data: str, train_repeats: int, infer_repeats: int, variant: str = "simple_dp3") -> dict[str, float]:
     """`dp3-train`'s own step on DATA (runs inside ``--worker ours``)."""
     import tempfile
 
@@ -61,7 +62,8 @@ def time_ours(data: str, train_repeats: int, infer_repeats: int) -> dict[str, fl
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(target_steps=1500, eval_episodes=0, device="cpu", seed=0)
-        tr = Trainer(data, tmp, {"horizon": 4, "n_obs_steps": 2, "n_action_steps": 3, "num_inference_steps": 10},
+        tr = Trainer(data, tmp, {"horizon": 4, "n_obs_steps": 2, "n_action_steps": 3, "num_inference_steps": 10,
+                                   "variant": variant},
                      cfg, resume=False)
         rng = np.random.default_rng(0)
         tr.policy.train()
@@ -81,7 +83,7 @@ def time_ours(data: str, train_repeats: int, infer_repeats: int) -> dict[str, fl
 
 
 def time_official(official: str, train_repeats: int, infer_repeats: int, state_dim: int,
-                  action_dim: int) -> dict[str, float]:
+                  action_dim: int, variant: str = "simple_dp3") -> dict[str, float]:
     """Runs inside the official environment (``--worker official``)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from official_dp3 import _stub_modules
@@ -95,7 +97,7 @@ def time_official(official: str, train_repeats: int, infer_repeats: int, state_d
 
     OmegaConf.register_new_resolver("eval", eval, replace=True)
     with initialize_config_dir(config_dir=str(Path(official) / "diffusion_policy_3d" / "config"), version_base=None):
-        cfg = compose(config_name="simple_dp3", overrides=["horizon=4", "n_obs_steps=2", "n_action_steps=3"])
+        cfg = compose(config_name=variant, overrides=["horizon=4", "n_obs_steps=2", "n_action_steps=3"])
     OmegaConf.set_struct(cfg, False)
     cfg.task.shape_meta = {"obs": {"point_cloud": {"shape": [512, 3], "type": "point_cloud"},
                                    "agent_pos": {"shape": [state_dim], "type": "low_dim"}},
@@ -141,6 +143,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--official", required=True, help="the official checkout's 3D-Diffusion-Policy folder")
     ap.add_argument("--official-python", help="python of the official environment (needed unless --worker)")
+    ap.add_argument("--variants", nargs="+", choices=("simple_dp3", "dp3"), default=["simple_dp3"])
+    ap.add_argument("--variant", choices=("simple_dp3", "dp3"), default="simple_dp3", help=argparse.SUPPRESS)
     ap.add_argument("--data", help="the dataset our step trains on (default: 10 scripted lift demos recorded now)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--train-repeats", type=int, default=5)
@@ -153,10 +157,11 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     if args.worker == "official":
-        print(json.dumps(time_official(args.official, args.train_repeats, args.infer_repeats, *args.dims)))
+        print(json.dumps(time_official(args.official, args.train_repeats, args.infer_repeats, *args.dims,
+                                       variant=args.variant)))
         return
     if args.worker == "ours":
-        print(json.dumps(time_ours(args.data, args.train_repeats, args.infer_repeats)))
+        print(json.dumps(time_ours(args.data, args.train_repeats, args.infer_repeats, args.variant)))
         return
     import os
     import tempfile
@@ -164,35 +169,43 @@ def main() -> None:
     commit = subprocess.run(["git", "-C", args.official, "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     print(f"official code at {args.official} (commit {commit or 'unknown'}), {args.threads} threads")
-    reps = ["--train-repeats", str(args.train_repeats), "--infer-repeats", str(args.infer_repeats),
-            "--threads", str(args.threads), "--official", args.official]
     tuned = {**os.environ, "GLIBC_TUNABLES": RETAIN_TUNABLES}
-    ratios: dict[str, list[float]] = {"train": [], "train_tuned": [], "infer": []}
+    names = {"simple_dp3": "Simple DP3", "dp3": "DP3"}
+    summary = []
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data
         if data is None:
             data = str(Path(tmp) / "lift.zarr")
             subprocess.run([str(Path(sys.executable).parent / "dp3-collect"), "--source", "scripted", "--episodes",
                             "10", "--num-points", "512", "--out", data, "--no-mcap"], check=True, capture_output=True)
-        for r in range(args.rounds):
-            ours = worker(["--worker", "ours", "--data", data, *reps])
-            dims = ["--dims", str(ours["state_dim"]), str(ours["action_dim"])]
-            theirs = worker(["--worker", "official", *reps, *dims], python=args.official_python)
-            tuned_t = worker(["--worker", "official", *reps, *dims], env=tuned, python=args.official_python)
-            ratios["train"].append(theirs["train_step_s"] / ours["train_step_s"])
-            ratios["train_tuned"].append(tuned_t["train_step_s"] / ours["train_step_s"])
-            ratios["infer"].append(theirs["inference_s"] / ours["inference_s"])
-            print(f"round {r + 1}: train step ours {ours['train_step_s']:.3f} s, official {theirs['train_step_s']:.3f} s "
-                  f"-> {ratios['train'][-1]:.2f}x (official with our allocator settings {tuned_t['train_step_s']:.3f} s "
-                  f"-> {ratios['train_tuned'][-1]:.2f}x); inference ours {1e3 * ours['inference_s']:.1f} ms, official "
-                  f"{1e3 * theirs['inference_s']:.1f} ms -> {ratios['infer'][-1]:.2f}x", flush=True)
+        for variant in args.variants:
+            train_reps, infer_reps = args.train_repeats, args.infer_repeats
+            if variant == "dp3":  # seconds per training step on both sides
+                train_reps, infer_reps = max(2, train_reps // 2), max(5, infer_reps // 3)
+            reps = ["--train-repeats", str(train_reps), "--infer-repeats", str(infer_reps),
+                    "--threads", str(args.threads), "--official", args.official, "--variant", variant]
+            ratios: dict[str, list[float]] = {"train": [], "train_tuned": [], "infer": []}
+            for r in range(args.rounds):
+                ours = worker(["--worker", "ours", "--data", data, *reps])
+                dims = ["--dims", str(ours["state_dim"]), str(ours["action_dim"])]
+                theirs = worker(["--worker", "official", *reps, *dims], python=args.official_python)
+                tuned_t = worker(["--worker", "official", *reps, *dims], env=tuned, python=args.official_python)
+                ratios["train"].append(theirs["train_step_s"] / ours["train_step_s"])
+                ratios["train_tuned"].append(tuned_t["train_step_s"] / ours["train_step_s"])
+                ratios["infer"].append(theirs["inference_s"] / ours["inference_s"])
+                print(f"{names[variant]} round {r + 1}: train step ours {ours['train_step_s']:.3f} s, official "
+                      f"{theirs['train_step_s']:.3f} s -> {ratios['train'][-1]:.2f}x (official with our allocator "
+                      f"settings {tuned_t['train_step_s']:.3f} s -> {ratios['train_tuned'][-1]:.2f}x); inference ours "
+                      f"{1e3 * ours['inference_s']:.1f} ms, official {1e3 * theirs['inference_s']:.1f} ms -> "
+                      f"{ratios['infer'][-1]:.2f}x", flush=True)
+            summary.append(f"{names[variant]} vs official over {args.rounds} rounds: training step "
+                           f"{span(ratios['train'])}; against the official code with our allocator settings "
+                           f"{span(ratios['train_tuned'])}; inference {span(ratios['infer'])}")
+    print("\n".join(summary))
 
-    def span(v: list[float]) -> str:
-        return f"{min(v):.2f}-{max(v):.2f}x (median {np.median(v):.2f}x)"
 
-    print(f"Simple DP3 vs official over {args.rounds} rounds: training step {span(ratios['train'])}; against the "
-          f"official code with our allocator settings {span(ratios['train_tuned'])}; inference {span(ratios['infer'])}")
-
+def span(v: list[float]) -> str:
+    return f"{min(v):.2f}-{max(v):.2f}x (median {np.median(v):.2f}x)"
 
 if __name__ == "__main__":
     main()
