@@ -1,13 +1,14 @@
 """Deploy-loop latency and control rate: Simple DP3 at 512 and 1024 points driving the real-time simulated robot.
 
-Run: python bench/deploy_loop.py [--steps 100] [--threads N] [--process] [--inference-steps K]
+Run: python bench/deploy_loop.py [--steps 100] [--threads N] [--process] [--inference-steps K] [--checkpoints CKPT ...]
 For each point count: 2 scripted lift demos, a 3-step training run (the network's cost does not depend on its
 weights), then `RobotRunner` at the dataset's 10 Hz against `SimRobot(realtime=True)` — the workcell ticking on the
 wall clock in its own thread, as a controller does; with ``--process`` in its own process, `ProcessSimRobot`, as
 `dp3-deploy --realtime` runs it and as a robot controller is — with the task camera. Reported: observation →
 first action (camera read to the chunk's first command, on the steps that plan), every stage's median, the achieved
 rate and the jitter of the loop period. Baseline in the same run: the same loop with the network call replaced by
-replaying the last chunk (what the loop costs without inference).
+replaying the last chunk (what the loop costs without inference). With ``--checkpoints`` the given trained runs are
+measured instead (e.g. a Simple DP3 and a DP3 run on the same demos: their first-action latency side by side).
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ def main() -> None:
     ap.add_argument("--process", action="store_true", help="the simulated robot in its own process")
     ap.add_argument("--inference-steps", type=int,
                     help="DDIM steps per plan (default: the checkpoint's, 5 on dp3-toolkit datasets)")
+    ap.add_argument("--checkpoints", nargs="+", type=Path, help="measure these trained runs (latest.pt) instead")
     args = ap.parse_args()
     if args.threads:
         import torch
@@ -112,18 +114,22 @@ def main() -> None:
           "rate | jitter |")
     print("|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        for points in (512, 1024):
-            policy = Policy.load(checkpoint(Path(tmp), points), device="cpu", inference_steps=args.inference_steps)
+        runs = args.checkpoints or [None, None]
+        for run, points in zip(runs, (512, 1024) if args.checkpoints is None else [None] * len(runs)):
+            ckpt = run if run is not None else checkpoint(Path(tmp), points)
+            policy = Policy.load(ckpt, device="cpu", inference_steps=args.inference_steps)
+            label = f"{policy.config.num_points}" if run is None else \
+                f"{policy.config.num_points} ({policy.config.variant}, {run})"
+            name = {"simple_dp3": "Simple DP3", "dp3": "DP3"}[policy.config.variant]
             alone = [plan_alone(policy, gap) for gap in (0.0, 0.1, 0.3)]
-            print(f"<!-- {points} points: Policy.plan alone {alone[0]:.1f} ms back to back, {alone[1]:.1f} ms 0.1 s "
+            print(f"<!-- {label} points: Policy.plan alone {alone[0]:.1f} ms back to back, {alone[1]:.1f} ms 0.1 s "
                   f"apart, {alone[2]:.1f} ms 0.3 s apart -->", flush=True)
             for replay in (True, False):
                 r = measure(policy, args.steps, replay, args.process)
-                print(f"| {points} | {'no inference (baseline)' if replay else 'Simple DP3'} | "
+                print(f"| {label} | {'no inference (baseline)' if replay else name} | "
                       f"{r['first_action_ms']:.1f} / {r['first_action_p95_ms']:.1f} ms | {r['sensor_ms_median']:.1f} | "
                       f"{r['cloud_ms_median']:.1f} | {r['plan_ms']:.1f} | {r['command_ms_median']:.1f} | "
                       f"{r['rate_hz']:.2f} Hz | {r['jitter_ms']:.1f} ms |", flush=True)
-
 
 if __name__ == "__main__":
     main()
