@@ -40,7 +40,9 @@ from dp3_toolkit.dataset.errors import (
 
 SCHEMA_VERSION = 1
 TIME_CHUNK = 10
-#: Per-episode metadata arrays and their dtypes. ``source`` is a short string ("scripted", "keyboard", "hand", ...).
+#: Per-episode metadata arrays and their dtypes in zarr format 2, where DP3's zarr 2.12 reads fixed-length strings.
+#: ``source`` is a short string ("scripted", "keyboard", "hand", ...). Format 3 stores the two string fields in its
+#: ``string`` data type (variable-length UTF-8, `meta_dtype`), which other v3 readers know.
 EPISODE_FIELDS: dict[str, str] = {
     "seed": "int64",
     "success": "bool",
@@ -65,6 +67,12 @@ COMPATIBILITY_KEYS = (
     "action_mode",
     "home_rotation",
 )
+
+
+def meta_dtype(name: str, zarr_format: int = 2) -> Any:
+    """The dtype of per-episode field NAME in a store of that zarr format (`EPISODE_FIELDS`)."""
+    dtype = EPISODE_FIELDS[name]
+    return str if zarr_format == 3 and dtype.startswith("<U") else dtype
 
 
 def compressor(zarr_format: int = 2) -> Any:
@@ -343,10 +351,8 @@ class DatasetWriter:
         return w
 
     def _create_meta(self, name: str, n: int) -> zarr.Array:
-        with warnings.catch_warnings():  # zarr 3 has no v3 spec for fixed-length strings yet; it stores them fine
-            warnings.simplefilter("ignore")
-            arr = self.meta.create_array(name, shape=(n,), chunks=(4096,), dtype=EPISODE_FIELDS[name],
-                                         compressors=compressor(self.zarr_format))
+        arr = self.meta.create_array(name, shape=(n,), chunks=(4096,), dtype=meta_dtype(name, self.zarr_format),
+                                     compressors=compressor(self.zarr_format))
         if n:
             arr[:] = np.zeros((n,), dtype=EPISODE_FIELDS[name])
         return arr

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import warnings
 from pathlib import Path
 
 import numcodecs
@@ -63,10 +64,19 @@ def test_round_trip_of_every_key_and_metadata(tmp_path):
 
 def test_zarr_format_3_option(tmp_path):
     path = tmp_path / "v3.zarr"
-    _write(path, zarr_format=3)
-    ds = open_dataset(path)
-    assert ds.root.metadata.zarr_format == 3 and ds.n_episodes == 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. zarr's "no Zarr V3 specification" for fixed-length strings
+        w = _write(path, zarr_format=3)
+        w.add_episode(episode(3, 9), source="keyboard", instruction="lift the red cube " * 10)
+        ds = open_dataset(path)
+        infos = ds.episodes()
+    assert ds.root.metadata.zarr_format == 3 and ds.n_episodes == 4
     np.testing.assert_array_equal(ds.episode(2)["action"], episode(2, 12)["action"])
+    assert [i.source for i in infos] == ["scripted"] * 3 + ["keyboard"]
+    assert infos[3].instruction == "lift the red cube " * 10 and infos[0].instruction == ""
+    # the string fields use v3's registered `string` data type, which other v3 readers know
+    for name in ("source", "instruction"):
+        assert ds.root["meta"][name].metadata.to_dict()["data_type"] == "string"
 
 
 def test_create_refuses_existing_and_append_checks_compatibility(tmp_path):
