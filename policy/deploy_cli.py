@@ -187,9 +187,18 @@ def _run(args: argparse.Namespace) -> int:
         robot = SafeRobot(open_robot(args.robot), SafetyLimits(workspace=box, max_tcp_speed=args.max_speed,
                                                                period=1.0 / hz))
         robot.start_watchdog()
-    camera, extrinsics, camera_meta = _camera(args, robot, policy, sim)
-    tick = robot.tick if isinstance(robot, SimRobot) else None
-    operator = _operator(args, robot, task, sim) if args.takeover else None
+    camera = None
+    try:
+        camera, extrinsics, camera_meta = _camera(args, robot, policy, sim)
+        tick = robot.tick if isinstance(robot, SimRobot) else None
+        operator = _operator(args, robot, task, sim) if args.takeover else None
+    except BaseException:  # refused (e.g. a camera or takeover the set-up cannot have): release what was opened
+        if camera is not None:
+            camera.close()
+        robot.close()
+        if task is not None:
+            task.close()
+        raise
     runner = RobotRunner(policy, robot, camera, home, extrinsics=extrinsics, tick=tick, operator=operator)
     if operator is not None:
         def announce(step: int, driver: str) -> None:
@@ -265,6 +274,8 @@ def _run(args: argparse.Namespace) -> int:
             pass  # the robot is gone; nothing left to stop
         camera.close()
         robot.close()
+        if task is not None:  # with --realtime the robot's task lives in its own process; this one made the checks
+            task.close()
         if operator is not None:
             operator.close()
         if view is not None:
