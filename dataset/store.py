@@ -42,7 +42,7 @@ SCHEMA_VERSION = 1
 TIME_CHUNK = 10
 #: Per-episode metadata arrays and their dtypes in zarr format 2, where DP3's zarr 2.12 reads fixed-length strings.
 #: ``source`` is a short string ("scripted", "keyboard", "hand", ...). Format 3 stores the two string fields in its
-#: ``string`` data type (variable-length UTF-8, `meta_dtype`), which other v3 readers know.
+#: ``string`` data type (variable-length UTF-8, `_meta_dtype`), which other v3 readers know.
 EPISODE_FIELDS: dict[str, str] = {
     "seed": "int64",
     "success": "bool",
@@ -69,7 +69,7 @@ COMPATIBILITY_KEYS = (
 )
 
 
-def meta_dtype(name: str, zarr_format: int = 2) -> Any:
+def _meta_dtype(name: str, zarr_format: int = 2) -> Any:
     """The dtype of per-episode field NAME in a store of that zarr format (`EPISODE_FIELDS`)."""
     dtype = EPISODE_FIELDS[name]
     return str if zarr_format == 3 and dtype.startswith("<U") else dtype
@@ -351,7 +351,7 @@ class DatasetWriter:
         return w
 
     def _create_meta(self, name: str, n: int) -> zarr.Array:
-        arr = self.meta.create_array(name, shape=(n,), chunks=(4096,), dtype=meta_dtype(name, self.zarr_format),
+        arr = self.meta.create_array(name, shape=(n,), chunks=(4096,), dtype=_meta_dtype(name, self.zarr_format),
                                      compressors=compressor(self.zarr_format))
         if n:
             arr[:] = np.zeros((n,), dtype=EPISODE_FIELDS[name])

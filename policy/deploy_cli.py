@@ -193,11 +193,7 @@ def _run(args: argparse.Namespace) -> int:
         tick = robot.tick if isinstance(robot, SimRobot) else None
         operator = _operator(args, robot, task, sim) if args.takeover else None
     except BaseException:  # refused (e.g. a camera or takeover the set-up cannot have): release what was opened
-        if camera is not None:
-            camera.close()
-        robot.close()
-        if task is not None:
-            task.close()
+        _release(camera, robot, task)
         raise
     runner = RobotRunner(policy, robot, camera, home, extrinsics=extrinsics, tick=tick, operator=operator)
     if operator is not None:
@@ -272,10 +268,7 @@ def _run(args: argparse.Namespace) -> int:
             robot.stop()
         except WorkcellError:
             pass  # the robot is gone; nothing left to stop
-        camera.close()
-        robot.close()
-        if task is not None:  # with --realtime the robot's task lives in its own process; this one made the checks
-            task.close()
+        _release(camera, robot, task)
         if operator is not None:
             operator.close()
         if view is not None:
@@ -310,6 +303,17 @@ def _run(args: argparse.Namespace) -> int:
                                                "successes": ok, "episodes": len(results), "rollouts": results},
                                               indent=2))
     return 0
+
+
+def _release(camera, robot, task) -> None:
+    """Close what `_run` opened: the camera (if it got that far), the robot, and the simulated task. With
+    --realtime the robot's task lives in its own process and this one only made the checks; without it the robot
+    has closed the same task already (closing twice is harmless)."""
+    if camera is not None:
+        camera.close()
+    robot.close()
+    if task is not None:
+        task.close()
 
 
 def _operator(args, robot, task, sim: bool):
