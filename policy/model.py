@@ -88,8 +88,36 @@ class PointNetEncoder(nn.Module):
             x = points[s:s + step]
             for layer in self.mlp:
                 x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
-            out[s:s + step] = x.max(dim=1).indices  # the first maximum, as argmax (documented), and faster
+            out[s:s + step] = _first_argmax(x)
         return out
+
+
+def _first_argmax(x: torch.Tensor) -> torch.Tensor:
+    """``x.argmax(dim=1)`` of a (B, N, F) block: each column's first maximum over the N rows, exactly.
+
+    PyTorch's arg-max over a middle axis runs ~10× slower than its plain max there (25 ms of a 270 ms training
+    step). So the rows are cut into chunks of ~32: the chunks' maxima (a fast reduction) give the first chunk that
+    holds the column's maximum, and only that chunk is searched for its first row equal to it. Without a chunk size
+    that divides N, the plain arg-max.
+    """
+    b, n, f = x.shape
+    k = min((d for d in range(8, 129) if n % d == 0), key=lambda d: abs(d - 32), default=0)
+    if not k or n // k < 2:
+        return x.max(dim=1).indices  # the first maximum, as argmax (documented), and faster than argmax
+    c = n // k
+    chunks = x.view(b, c, k, f)
+    chunk_max = chunks.amax(dim=2)  # (B, C, F)
+    top = chunk_max.amax(dim=1, keepdim=True)  # (B, 1, F)
+    first = _first_true(chunk_max == top, c)  # the first chunk holding the maximum
+    rows = chunks.gather(1, first.view(b, 1, 1, f).expand(b, 1, k, f)).view(b, k, f)
+    return first * k + _first_true(rows == top, k)
+
+
+def _first_true(mask: torch.Tensor, n: int) -> torch.Tensor:
+    """The first True along dim 1 of a (B, n, F) mask, as a max-reduction of reversed row numbers (n − 1 where a
+    column has none: only NaN features, whose loss is NaN anyway)."""
+    rev = torch.arange(n, 0, -1, dtype=torch.int32, device=mask.device).view(1, n, 1)
+    return (n - torch.where(mask, rev, 0).amax(dim=1).long()).clamp_(max=n - 1)
 
 
 class ObsEncoder(nn.Module):

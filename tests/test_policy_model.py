@@ -42,15 +42,15 @@ def test_short_sequence_kernels_compute_the_same_unet(length):
     torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("rows", [4096, 450])
-def test_winners_only_backward_gives_the_same_gradients(rows, monkeypatch):
+@pytest.mark.parametrize(("rows", "points"), [(4096, 200), (450, 200), (4096, 211)])
+def test_winners_only_backward_gives_the_same_gradients(rows, points, monkeypatch):
     """The same features and gradients as pooling over every point; the gradient-free pass that finds the
     winners gives exactly the full MLP's arg-max, in one block of clouds or in several (450 rows: 2 clouds of 200
-    points a block, the last block short)."""
+    points a block, the last block short), by chunks of points (200 = 8 × 25) or without them (211, a prime)."""
     torch.manual_seed(0)
     monkeypatch.setattr(PointNetEncoder, "WINNER_ROWS", rows)
     enc = PointNetEncoder()
-    pts = torch.rand(7, 200, 3)
+    pts = torch.rand(7, points, 3)
     pts[:, 150:] = 0.0  # zero padding: tied maxima
     with torch.no_grad():
         assert torch.equal(enc._winner_indices(pts), enc.mlp(pts).argmax(dim=1))
@@ -144,3 +144,15 @@ def test_schedulers_sample_actions_in_range(scheduler):
         lo, hi = actions.min(0), actions.max(0)
         assert (a >= lo - 1e-5).all() and (a <= hi + 1e-5).all()
         assert (a.max(axis=(0, 1)) - a.min(axis=(0, 1)) > 0.05 * (hi - lo)).all()  # not collapsed to one value
+
+
+@pytest.mark.parametrize("points", [512, 200, 211, 16])
+def test_chunked_arg_max_is_the_first_maximum(points):
+    """`_first_argmax` finds each column's first maximum, as `argmax`, with ties inside a chunk, across chunks
+    and in a column of zeros."""
+    torch.manual_seed(1)
+    x = torch.randn(3, points, 40).relu_()
+    x[:, points // 2 - 3:points // 2 - 1] = x[:, 1:3]  # two late rows tied with early ones
+    x[:, points // 2:] = 0.0  # ties in every later chunk
+    x[0, :, 5] = 0.0  # a column with all rows tied
+    assert torch.equal(model_module._first_argmax(x), x.argmax(dim=1))
