@@ -13,7 +13,10 @@
 # all the same is deleted from the round before training; its frames still count as the operator's. The
 # control: as many human frames as the rounds' takeovers hold, as fresh scripted demos (whole episodes from new
 # scenes, until their frames reach that count) → dp3-train on the 10 demos plus those → dp3-eval. One table row per
-# run: success, human frames beyond the 10 demos, and success gained per 100 human frames.
+# run: success, human frames beyond the 10 demos, and success gained per 100 human frames. FRESH_OFFSETS (default
+# "300") picks the control's scenes: one control per offset o, its fresh demos from scenes 100000·s + o on, in
+# fresh/ for 300 and fresh<o>/ otherwise (e.g. FRESH_OFFSETS="300 400": two scene sets, so the control's result is
+# not one scene block's).
 # Extra dp3-train options: DP3_TRAIN_ARGS (e.g. "--steps 1500"); extra dp3-deploy options: DP3_DEPLOY_ARGS (the
 # stand-in's rule, e.g. "--intervene-distance 0" for an operator who steps in only when the policy stalls). RESUME=1 keeps the stages OUT_DIR already holds
 # (a trained run with its evaluation, a recorded round) instead of starting the task again.
@@ -85,23 +88,26 @@ for t in "${tasks[@]}"; do
 a, b = '$base'.split('/'), '$ok'.split('/'); print(f'{100 * (int(b[0]) - int(a[0])) / int(a[1]) / max($human, 1) * 100:+.1f} pp')") |"
   done
   # the control: the same number of human frames as fresh demonstrations (whole episodes, new scenes)
-  n=1
-  while ! have "$d/fresh/latest.pt"; do
-    rm -rf "$d/fresh.zarr"
-    "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes "$n" --num-points 512 \
-      --seed $((100000 * seed + 300)) --scenes sequential --out "$d/fresh.zarr" --no-mcap > "$d/fresh-collect.log" 2>&1
-    got=$(frames "$d/fresh.zarr")
-    if ((got >= human)); then break; fi
-    n=$((n + 1))
-  done
-  got=$(frames "$d/fresh.zarr"); n=$("$bin/python" -c "
+  for offset in ${FRESH_OFFSETS:-300}; do
+    f=fresh; [[ "$offset" == 300 ]] || f="fresh$offset"
+    n=1
+    while ! have "$d/$f/latest.pt"; do
+      rm -rf "$d/$f.zarr"
+      "$bin/dp3-collect" --robot "$robot" --task "$task" --source scripted --episodes "$n" --num-points 512 \
+        --seed $((100000 * seed + offset)) --scenes sequential --out "$d/$f.zarr" --no-mcap > "$d/$f-collect.log" 2>&1
+      got=$(frames "$d/$f.zarr")
+      if ((got >= human)); then break; fi
+      n=$((n + 1))
+    done
+    got=$(frames "$d/$f.zarr"); n=$("$bin/python" -c "
 import sys
 from dp3_toolkit.dataset.store import open_dataset
-print(open_dataset(sys.argv[1]).n_episodes)" "$d/fresh.zarr")
-  # shellcheck disable=SC2086
-  have "$d/fresh/latest.pt" || "$bin/dp3-train" "$d/demos.zarr" "$d/fresh.zarr" --out "$d/fresh" --eval-episodes 0 --seed "$seed" \
-    ${DP3_TRAIN_ARGS:-} > "$d/fresh.log" 2>&1
-  ok=$(evaluate "$d/fresh")
-  echo "| $task | seed $seed | 10 demos + $n fresh demos | $ok | $got | $(python3 -c "
+print(open_dataset(sys.argv[1]).n_episodes)" "$d/$f.zarr")
+    # shellcheck disable=SC2086
+    have "$d/$f/latest.pt" || "$bin/dp3-train" "$d/demos.zarr" "$d/$f.zarr" --out "$d/$f" --eval-episodes 0 \
+      --seed "$seed" ${DP3_TRAIN_ARGS:-} > "$d/$f.log" 2>&1
+    ok=$(evaluate "$d/$f")
+    echo "| $task | seed $seed | 10 demos + $n fresh demos (scenes from $((100000 * seed + offset))) | $ok | $got | $(python3 -c "
 a, b = '$base'.split('/'), '$ok'.split('/'); print(f'{100 * (int(b[0]) - int(a[0])) / int(a[1]) / max($got, 1) * 100:+.1f} pp')") |"
+  done
 done

@@ -3,7 +3,7 @@
 # Usage: TRAIN_SEEDS="12 22" bash bench/corrections_spread.sh CELL_DIR [RUN ...]
 #
 # CELL_DIR is one task-seed folder that bench/corrections.sh wrote (demos.zarr, corrections*.zarr, fresh.zarr and
-# the runs run0, run1, ..., fresh trained on them). For every RUN (default: all of them) and every training seed,
+# the runs run0, run1, ..., fresh, fresh<offset> trained on them). For every RUN (default: all of them) and every training seed,
 # dp3-train runs again on exactly the datasets, --train-on choice and step count that RUN's config.json records,
 # with only --seed changed, into CELL_DIR/RUN-tseedS, and dp3-eval scores it on the same 20 unseen scenes
 # (1000–1019). The demo and correction data stay as they are, so the rows show how far one training's success moves
@@ -15,8 +15,9 @@ d=${1:?usage: TRAIN_SEEDS=\"12 22\" bash bench/corrections_spread.sh CELL_DIR [R
 bin=.venv/bin
 runs=("$@")
 if ((${#runs[@]} == 0)); then
-  for c in "$d"/run[0-9]*/config.json "$d"/fresh/config.json; do
-    [[ -e "$c" ]] && runs+=("$(basename "$(dirname "$c")")")
+  for c in "$d"/run[0-9]*/config.json "$d"/fresh*/config.json; do
+    r=$(basename "$(dirname "$c")")
+    [[ -e "$c" && "$r" != *-tseed* ]] && runs+=("$r")  # not this script's own retrainings
   done
 fi
 score() { "$bin/python" -c "import json,sys; r=json.load(open(sys.argv[1])); print(f\"{r['successes']}/{r['episodes']}\")" "$1"; }
