@@ -8,7 +8,7 @@
 # with only --seed changed, into CELL_DIR/RUN-tseedS, and dp3-eval scores it on the same 20 unseen scenes
 # (1000–1019). The demo and correction data stay as they are, so the rows show how far one training's success moves
 # on fixed data: a gap between corrections and fresh demos narrower than that is not a result. Finished runs with
-# their eval.json are kept (the script resumes).
+# their eval.json are kept (the script resumes). It ends with bench/corrections_summary.py's table of the whole cell.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 d=${1:?usage: TRAIN_SEEDS=\"12 22\" bash bench/corrections_spread.sh CELL_DIR [RUN ...]}; shift
@@ -42,3 +42,6 @@ print(' '.join(sets + ['--train-on', c['train']['train_on'], '--steps', str(c['t
   done
   echo "| $(basename "$d") | $run | ${args[*]} | $row |"
 done
+# the whole cell as it now stands: means, per-100-frame gains and paired differences (bench/corrections_summary.py)
+echo
+"$bin/python" bench/corrections_summary.py "$d"
