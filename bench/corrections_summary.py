@@ -24,6 +24,7 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 TRAINED = re.compile(r"trained \d+ steps \(\d+ epochs\) in (\d+(?:\.\d+)?) s")
 
@@ -68,14 +69,15 @@ def _train_seconds(log: Path) -> float | None:
     return float(m.group(1)) if m else None
 
 
-def _kind(name: str) -> str:
+def _kind(name: str) -> str | None:
+    """What a run folder bench/corrections.sh names ``name`` is, or None for another folder (e.g. a dataset's)."""
     if name == "run0":
         return "baseline"
     if re.fullmatch(r"run\d+", name):
         return "round"
     if re.fullmatch(r"fresh\d*", name):
         return "control"
-    raise CellError(f"{name}: not a run name bench/corrections.sh writes (run<r>, fresh, fresh<offset>)")
+    return None
 
 
 def load_cell(cell: Path) -> list[Row]:
@@ -88,10 +90,9 @@ def load_cell(cell: Path) -> list[Row]:
         if not (run_dir / "eval.json").exists():
             continue  # a training still running or one that stopped
         base = run_dir.name.split("-tseed")[0]
-        try:
-            kind = _kind(base)
-        except CellError:
-            continue  # another folder (e.g. a dataset's)
+        kind = _kind(base)
+        if kind is None:
+            continue
         ev = _json(run_dir / "eval.json")
         seed = int(_json(cfg_path)["train"]["seed"])
         row = rows.setdefault(base, Row(base, kind, episodes=int(ev["episodes"])))
@@ -118,16 +119,27 @@ def load_cell(cell: Path) -> list[Row]:
     return sorted(rows.values(), key=lambda r: (order[r.kind], len(r.name), r.name))
 
 
-def _scores(row: Row, seeds: list[int]) -> str:
-    return ", ".join(str(row.successes[s]) if s in row.successes else "not run" for s in seeds)
+def _scores(row: Row, seeds: list[int], of: str = "") -> list[str]:
+    """The row's successes at each of ``seeds`` (``of`` appended, e.g. "/20"), "not run" where it has none."""
+    return [f"{row.successes[s]}{of}" if s in row.successes else "not run" for s in seeds]
+
+
+class TableRow(NamedTuple):
+    """One cell's line of the cross-cell table."""
+
+    cell: str
+    baseline: str
+    round: str
+    controls: list[str]
+    gains: str
 
 
 def _gain(g: float | None) -> str:
     return "–" if g is None else f"{g:+.2f}".replace("-", "−")
 
 
-def describe(cell: Path) -> tuple[list[str], list[str]]:
-    """Lines for one cell, and its columns in the cross-cell table (cell, baseline, round, controls…, gains)."""
+def describe(cell: Path) -> tuple[list[str], TableRow]:
+    """Lines for one cell, and its line of the cross-cell table."""
     rows = load_cell(cell)
     baseline = rows[0]
     seeds = sorted({s for r in rows for s in r.successes})
@@ -135,7 +147,7 @@ def describe(cell: Path) -> tuple[list[str], list[str]]:
     lines += ["| run | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | human frames | per 100 human frames |"]
     lines += ["|---|" + "---|" * (len(seeds) + 3)]
     for r in rows:
-        cells = [str(r.successes[s]) + f"/{r.episodes}" if s in r.successes else "not run" for s in seeds]
+        cells = _scores(r, seeds, of=f"/{r.episodes}")
         lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {r.mean:.1f}/{r.episodes} | {r.human_frames} | "
                      f"{_gain(r.gain_per_100(baseline))} |")
     rounds = [r for r in rows if r.kind == "round"]
@@ -159,40 +171,37 @@ def describe(cell: Path) -> tuple[list[str], list[str]]:
 
     def cellfmt(r: Row, frames: bool) -> str:
         extra = f"; {r.human_frames}" if frames else ""
-        return f"{_scores(r, seeds)} ({r.mean:.1f}{extra})"
+        return f"{', '.join(_scores(r, seeds))} ({r.mean:.1f}{extra})"
 
-    first = controls[0] if controls else None
-    table = [cell.name, cellfmt(baseline, False)]
-    table.append(cellfmt(rounds[-1], True) if rounds else "–")
-    table += [cellfmt(c, i == 0) for i, c in enumerate(controls)]
     g_round = rounds[-1].gain_per_100(baseline) if rounds else None
-    g_ctrl = first.gain_per_100(baseline) if first else None
-    table.append(f"{_gain(g_round)} / {_gain(g_ctrl)}")
-    return lines, table
+    g_ctrl = controls[0].gain_per_100(baseline) if controls else None
+    return lines, TableRow(cell.name, cellfmt(baseline, False), cellfmt(rounds[-1], True) if rounds else "–",
+                           [cellfmt(c, i == 0) for i, c in enumerate(controls)], f"{_gain(g_round)} / {_gain(g_ctrl)}")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("cells", nargs="+", type=Path, help="task-seed folders bench/corrections.sh wrote")
     a = p.parse_args(argv)
-    table: list[list[str]] = []
-    n_controls = 0
+    table: list[TableRow] = []
     try:
         for cell in a.cells:
             lines, row = describe(cell)
             print("\n".join(lines))
             table.append(row)
-            n_controls = max(n_controls, len(row) - 4)
     except CellError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    controls = ["the control, first scene set (human frames)"] + [f"control {i + 1}" for i in range(1, n_controls)]
+    n_controls = max(len(t.controls) for t in table)
+    controls = ["the control, first scene set (human frames)", *[f"control {i + 1}" for i in range(1, n_controls)]]
+    controls = controls[:n_controls]  # no control column where no cell has a control
     head = ["cell", "baseline", "the round (human frames)", *controls,
             "per 100 human frames over the baseline mean: round / first control"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
-    for cols in table:  # a cell with fewer controls is padded so the gains stay in the last column
-        print("| " + " | ".join(cols[:-1] + ["–"] * (n_controls + 4 - len(cols)) + cols[-1:]) + " |")
+    for t in table:  # a cell with fewer controls is padded so the gains stay in the last column
+        cols = [t.cell, t.baseline, t.round, *t.controls, *["–"] * (n_controls - len(t.controls)), t.gains]
+        print("| " + " | ".join(cols) + " |")
     return 0
 
 
