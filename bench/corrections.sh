@@ -110,4 +110,8 @@ print(open_dataset(sys.argv[1]).n_episodes)" "$d/$f.zarr")
     echo "| $task | seed $seed | 10 demos + $n fresh demos (scenes from $((100000 * seed + offset))) | $ok | $got | $(python3 -c "
 a, b = '$base'.split('/'), '$ok'.split('/'); print(f'{100 * (int(b[0]) - int(a[0])) / int(a[1]) / max($got, 1) * 100:+.1f} pp')") |"
   done
+  # the cell in bench/RESULTS.md's units (rollouts per 100 human frames on the means; the rows above give
+  # percentage points of this one training) and the round against each control (bench/corrections_summary.py)
+  echo
+  "$bin/python" bench/corrections_summary.py "$d"
 done
