@@ -7,7 +7,10 @@ window gathering and augmentation (`data.batch`), the loss's forward pass (the p
 winner pass, the encoder as a whole, the UNet), the backward pass, AdamW with the schedule, the EMA update. Medians
 over ``--steps`` steps after 5 warm-up steps, in a process that keeps freed memory as `dp3-train` does. The GEMM
 probe times the winner pass's largest product (4096 × 128 by 128 × 256) before and after, so step times measured on
-different days can be compared through it (this machine's rate moved 2–5× between sessions).
+different days can be compared through it (this machine's rate moved 2–5× between sessions). Last, the floating-point
+work of one step's loss and backward is counted (`torch.utils.flop_counter`, matrix products and convolutions), whole
+and the UNet's share, with the time it would take at the probe's faster rate: the step's floor if every product ran
+at that rate and nothing else cost anything.
 """
 
 from __future__ import annotations
@@ -31,6 +34,20 @@ def gemm_gflops(repeats: int = 40) -> float:
         torch.nn.functional.linear(x, w, b)
         ts.append(time.perf_counter() - t0)
     return 4096 * 128 * 256 * 2 / float(np.median(ts)) / 1e9
+
+
+def step_flops(tr, rng: np.random.Generator) -> tuple[float, float]:
+    """Floating-point operations of one step's loss and backward: all of them, and the UNet's."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    windows = rng.permutation(len(tr.data))[: tr.cfg.batch_size]
+    aug = np.random.default_rng([0, 0, tr.step]) if tr.data.shift or tr.data.rotate else None
+    with FlopCounterMode(display=False) as counter:
+        tr.model(tr.data.batch(windows, aug), tr.gen).backward()
+    tr.opt.zero_grad(set_to_none=True)
+    counts = counter.get_flop_counts()
+    unet = [k for k in counts if k.endswith(".model")]
+    return float(counter.get_total_flops()), float(sum(counts[unet[0]].values())) if unet else float("nan")
 
 
 def main() -> None:
@@ -99,6 +116,7 @@ def main() -> None:
             tr.step += 1
             lap("EMA", t0)
             lap("step", t_step)
+        flops, unet_flops = step_flops(tr, rng)
     after = gemm_gflops()
     step = float(np.median(parts["step"]))
     print(f"{args.variant}, batch {tr.cfg.batch_size}, {torch.get_num_threads()} threads; GEMM probe "
@@ -108,6 +126,9 @@ def main() -> None:
     for name in order:
         v = float(np.median(parts[name]))
         print(f"{name:38s} {1e3 * v:8.1f} ms  {100 * v / step:5.1f} %")
+    rate = max(before, after) * 1e9
+    print(f"products and convolutions: {flops / 1e9:.1f} GFLOP per step (UNet {unet_flops / 1e9:.1f}); at "
+          f"{rate / 1e9:.0f} GFLOPS {1e3 * flops / rate:.0f} ms, {100 * flops / rate / step:.0f} % of the step")
 
 
 if __name__ == "__main__":
