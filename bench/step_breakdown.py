@@ -36,14 +36,19 @@ def gemm_gflops(repeats: int = 40) -> float:
     return 4096 * 128 * 256 * 2 / float(np.median(ts)) / 1e9
 
 
+def next_batch(tr, rng: np.random.Generator):
+    """A training batch as `Trainer.run` draws one: random windows, augmented when the recipe augments."""
+    windows = rng.permutation(len(tr.data))[: tr.cfg.batch_size]
+    aug = np.random.default_rng([0, 0, tr.step]) if tr.data.shift or tr.data.rotate else None
+    return tr.data.batch(windows, aug)
+
+
 def step_flops(tr, rng: np.random.Generator) -> tuple[float, float]:
     """Floating-point operations of one step's loss and backward: all of them, and the UNet's."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    windows = rng.permutation(len(tr.data))[: tr.cfg.batch_size]
-    aug = np.random.default_rng([0, 0, tr.step]) if tr.data.shift or tr.data.rotate else None
     with FlopCounterMode(display=False) as counter:
-        tr.model(tr.data.batch(windows, aug), tr.gen).backward()
+        tr.model(next_batch(tr, rng), tr.gen).backward()
     tr.opt.zero_grad(set_to_none=True)
     counts = counter.get_flop_counts()
     unet = [k for k in counts if k.endswith(".model")]
@@ -99,10 +104,8 @@ def main() -> None:
         for i in range(5 + args.steps):
             if i == 5:
                 parts.clear()
-            windows = rng.permutation(len(tr.data))[: tr.cfg.batch_size]
-            aug = np.random.default_rng([0, 0, tr.step]) if tr.data.shift or tr.data.rotate else None
             t_step = t0 = time.perf_counter()
-            batch = tr.data.batch(windows, aug)
+            batch = next_batch(tr, rng)
             t0 = lap("windows and augmentation", t0)
             loss = tr.model(batch, tr.gen)
             t0 = lap("forward (loss)", t0)
