@@ -24,21 +24,33 @@ from dp3_toolkit.policy.robot_loop import RobotRunner
 BIN = Path(sys.executable).parent
 
 
-def _runner(checkpoint, operator_for, seed=1000):
-    policy = Policy.load(checkpoint, device="cpu")
-    task = make_eval_task(policy.meta)
-    robot = SimRobot.from_task(task, seed=seed)
-    op = operator_for(task, robot)
-    runner = RobotRunner(policy, robot, robot.camera(), task.home_rotation, tick=robot.tick, operator=op)
-    switches: list[tuple[int, str]] = []
-    runner.on_switch = lambda step, who: switches.append((step, who))
-    return runner, task, robot, op, switches
+@pytest.fixture
+def make_runner():
+    """A policy on the simulated robot with an operator; each robot is closed at teardown, in this thread. Left to
+    the garbage collector, its renderers may be finalized on another thread (a later test's viser server), where
+    their EGL context cannot be made current (EGL_BAD_ACCESS, reported by pytest as an unraisable exception)."""
+    robots: list[SimRobot] = []
+
+    def make(checkpoint, operator_for, seed=1000):
+        policy = Policy.load(checkpoint, device="cpu")
+        task = make_eval_task(policy.meta)
+        robot = SimRobot.from_task(task, seed=seed)
+        robots.append(robot)
+        op = operator_for(task, robot)
+        runner = RobotRunner(policy, robot, robot.camera(), task.home_rotation, tick=robot.tick, operator=op)
+        switches: list[tuple[int, str]] = []
+        runner.on_switch = lambda step, who: switches.append((step, who))
+        return runner, task, robot, op, switches
+
+    yield make
+    for robot in robots:
+        robot.close()
 
 
-def test_the_expert_takes_over_a_failing_policy_bumplessly_and_finishes(lift_run):
+def test_the_expert_takes_over_a_failing_policy_bumplessly_and_finishes(lift_run, make_runner):
     """A 3-step policy does not lift the cube; the stand-in operator steps in by its rule, starts where the robot
     is, and (with the step budget restarted) completes the task; every frame says who produced its action."""
-    runner, task, robot, op, switches = _runner(
+    runner, task, robot, op, switches = make_runner(
         lift_run[1], lambda task, robot: ExpertOperator(task, InterventionRule(stall=0.5)))
     robot.reset(1000)
     out = runner.run_episode(task.max_steps, done=task.is_success, record=True, seed=1000)
@@ -53,7 +65,7 @@ def test_the_expert_takes_over_a_failing_policy_bumplessly_and_finishes(lift_run
     assert out.steps > task.max_steps - (task.max_steps - k)  # the operator had a full budget after the takeover
 
 
-def test_keyboard_takeover_and_hand_back_restart_the_policy_history(lift_run):
+def test_keyboard_takeover_and_hand_back_restart_the_policy_history(lift_run, make_runner):
     holder = {}
 
     def make(task, robot):
@@ -61,7 +73,7 @@ def test_keyboard_takeover_and_hand_back_restart_the_policy_history(lift_run):
         holder["op"] = op
         return op
 
-    runner, task, robot, op, switches = _runner(lift_run[1], make)
+    runner, task, robot, op, switches = make_runner(lift_run[1], make)
     seen = []
 
     def on_step(info):
