@@ -57,8 +57,8 @@ def time_ours(data: str, train_repeats: int, infer_repeats: int, variant: str = 
     import tempfile
 
     import torch
-
     from dp3_toolkit.policy.train import TrainConfig, Trainer
+    from step_breakdown import draw  # this script's folder is on sys.path: it runs as a script
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(target_steps=1500, eval_episodes=0, device="cpu", seed=0)
@@ -69,9 +69,7 @@ def time_ours(data: str, train_repeats: int, infer_repeats: int, variant: str = 
         tr.policy.train()
 
         def step():  # one batch of Trainer.run: a shuffled slice of windows, its augmentation, train_step
-            windows = rng.permutation(len(tr.data))[: tr.cfg.batch_size]
-            aug = np.random.default_rng([0, 0, tr.step]) if tr.data.shift or tr.data.rotate else None
-            tr.train_step(windows, aug)
+            tr.train_step(*draw(tr, rng))
 
         t_train = median_time(step, train_repeats, 1)
         net = tr.ema.model

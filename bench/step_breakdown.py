@@ -36,11 +36,18 @@ def gemm_gflops(repeats: int = 40) -> float:
     return 4096 * 128 * 256 * 2 / float(np.median(ts)) / 1e9
 
 
-def next_batch(tr, rng: np.random.Generator):
-    """A training batch as `Trainer.run` draws one: random windows, augmented when the recipe augments."""
+def draw(tr, rng: np.random.Generator) -> tuple[np.ndarray, np.random.Generator | None]:
+    """One batch's windows and augmentation generator, shaped like `Trainer.run`'s (a batch-size slice of shuffled
+    windows; a generator only when the recipe augments) but drawn from ``rng`` and the step, not the epoch's
+    shard. `bench/official_speed.py` times our step on the same draw."""
     windows = rng.permutation(len(tr.data))[: tr.cfg.batch_size]
     aug = np.random.default_rng([0, 0, tr.step]) if tr.data.shift or tr.data.rotate else None
-    return tr.data.batch(windows, aug)
+    return windows, aug
+
+
+def next_batch(tr, rng: np.random.Generator):
+    """The training batch of `draw`'s windows, augmented when the recipe augments."""
+    return tr.data.batch(*draw(tr, rng))
 
 
 def step_flops(tr, rng: np.random.Generator) -> tuple[float, float]:
